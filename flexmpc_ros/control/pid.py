@@ -1,0 +1,235 @@
+r"""Discrete PID position controller for the crank, with output clamp and anti-windup.
+
+The baseline of the paper's Section 9: a PID on the crank angle ``q`` that commands the crank
+torque. It sees only the measured ``q``; the vibration is left to the structure's own damping.
+
+One call of :meth:`PidController.step` is one control period of length ``dt_s`` (passed in, as
+``control_toolbox``'s ``compute_command(error, dt_s)``). With the error :math:`e_k = r_k - y_k`
+and the derivative signal :math:`s_k = -y_k` (``derivative_on="measurement"``, no derivative kick
+on reference steps) or :math:`s_k = e_k` (``derivative_on="error"``):
+
+.. math::
+    P_k &= k_p e_k \\
+    D_k &= \frac{T_f}{T_f + \Delta t} D_{k-1} + \frac{k_d}{T_f + \Delta t}(s_k - s_{k-1})
+        \qquad\text{(backward Euler of } k_d s / (T_f s + 1)\text{)} \\
+    I_k &= I_{k-1} + k_i e_k \Delta t \\
+    v_k &= P_k + I_k + D_k, \qquad u_k = \min(\max(v_k, u_{min}), u_{max})
+
+Anti-windup (named as in ros2_controllers):
+
+``"none"``
+    :math:`I` integrates always.
+``"back_calculation"``
+    after the clamp, :math:`I_k \mathrel{+}= k_b \Delta t\,(u_k - v_k)` (Åström and Hägglund),
+    so the integrator is bled towards the value that just saturates the output. The correction
+    acts from the next period on. Choose :math:`k_b \Delta t < 1`; a common choice is
+    :math:`k_b = 1/\sqrt{T_i T_d}` with :math:`T_i = k_p/k_i`, :math:`T_d = k_d/k_p`.
+``"conditional_integration"``
+    the increment :math:`k_i e_k \Delta t` is skipped when the output computed with it would
+    saturate *and* the error pushes further into that saturation.
+
+On the first call after :meth:`PidController.reset` the previous derivative signal is taken
+equal to the current one, so the derivative starts at zero.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+ANTIWINDUP_MODES = ("none", "back_calculation", "conditional_integration")
+DERIVATIVE_MODES = ("measurement", "error")
+
+
+@dataclass(frozen=True)
+class PidConfig:
+    """Gains, filter, clamp and anti-windup of :class:`PidController`.
+
+    The default gains place the three closed-loop poles of the rigid crank (reflected inertia
+    :math:`J \\approx 0.026` kg m^2, spec/model.md) at :math:`-\\omega` with
+    :math:`\\omega = 20` rad/s: :math:`k_d = 3 J\\omega`, :math:`k_p = 3 J\\omega^2`,
+    :math:`k_i = J\\omega^3`. They are a starting point; the benchmark tunes the PID to the MPC's
+    rise time as the paper did (Section 9).
+    """
+
+    kp: float = field(
+        default=31.2,
+        metadata={"doc": "proportional gain", "unit": "N m/rad", "min": 0.0},
+    )
+    ki: float = field(
+        default=208.0,
+        metadata={"doc": "integral gain", "unit": "N m/(rad s)", "min": 0.0},
+    )
+    kd: float = field(
+        default=1.56,
+        metadata={"doc": "derivative gain", "unit": "N m s/rad", "min": 0.0},
+    )
+    tf_s: float = field(
+        default=0.002,
+        metadata={
+            "doc": "time constant of the first-order filter on the derivative (0: unfiltered "
+            "backward difference); a few control periods keeps encoder noise out",
+            "unit": "s",
+            "min": 0.0,
+        },
+    )
+    derivative_on: str = field(
+        default="measurement",
+        metadata={
+            "doc": "signal differentiated: 'measurement' (-q, no kick on reference steps) or "
+            "'error' (q_ref - q)",
+            "unit": "",
+        },
+    )
+    u_min_nm: float = field(
+        default=-5.0,
+        metadata={"doc": "lower clamp of the torque command", "unit": "N m"},
+    )
+    u_max_nm: float = field(
+        default=5.0,
+        metadata={"doc": "upper clamp of the torque command", "unit": "N m"},
+    )
+    antiwindup: str = field(
+        default="back_calculation",
+        metadata={
+            "doc": "anti-windup strategy: 'none', 'back_calculation' or "
+            "'conditional_integration'",
+            "unit": "",
+        },
+    )
+    kb_per_s: float = field(
+        default=11.5,
+        metadata={
+            "doc": "back-calculation gain (used by 'back_calculation' only); default about "
+            "1/sqrt(Ti Td) = 1/sqrt(0.15 s * 0.05 s) for the default gains",
+            "unit": "1/s",
+            "min": 0.0,
+        },
+    )
+
+    def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("derivative_on", "antiwindup"):
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"PidConfig.{f.name} must be a real number, got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"PidConfig.{f.name} must be finite, got {value!r}")
+            lo = f.metadata.get("min")
+            if lo is not None and value < lo:
+                raise ValueError(f"PidConfig.{f.name} must be >= {lo}, got {value!r}")
+        if self.derivative_on not in DERIVATIVE_MODES:
+            raise ValueError(
+                f"PidConfig.derivative_on must be one of {DERIVATIVE_MODES}, "
+                f"got {self.derivative_on!r}"
+            )
+        if self.antiwindup not in ANTIWINDUP_MODES:
+            raise ValueError(
+                f"PidConfig.antiwindup must be one of {ANTIWINDUP_MODES}, "
+                f"got {self.antiwindup!r}"
+            )
+        if not self.u_min_nm < self.u_max_nm:
+            raise ValueError(
+                f"PidConfig needs u_min_nm < u_max_nm, got u_min_nm={self.u_min_nm!r}, "
+                f"u_max_nm={self.u_max_nm!r}"
+            )
+
+
+class PidController:
+    """PID on the crank angle with filtered derivative, output clamp and anti-windup.
+
+    Parameters
+    ----------
+    config : PidConfig
+        Gains, filter, clamp and anti-windup strategy.
+
+    Attributes
+    ----------
+    integral_nm : float
+        Integrator state :math:`I` [N m].
+    derivative_nm : float
+        Filtered derivative term :math:`D` [N m].
+    last_output_nm : float
+        The last (clamped) command [N m]; held on invalid input.
+    last_unclamped_nm : float
+        The last command before the clamp, :math:`v` [N m].
+    last_step_invalid : bool
+        True if the last call got a non-finite input or ``dt_s <= 0`` and held its output.
+    n_invalid_inputs : int
+        Number of such calls since construction or :meth:`reset`.
+    """
+
+    def __init__(self, config: PidConfig | None = None):
+        if config is None:
+            config = PidConfig()
+        if not isinstance(config, PidConfig):
+            raise ValueError(f"config must be a PidConfig, got {type(config).__name__}")
+        self.config = config
+        self.reset()
+
+    def _clamp(self, v: float) -> float:
+        return min(max(v, self.config.u_min_nm), self.config.u_max_nm)
+
+    def reset(self) -> None:
+        """Zero the integrator and the derivative filter; the held output becomes the clamp of 0."""
+        self.integral_nm = 0.0
+        self.derivative_nm = 0.0
+        self._s_prev: float | None = None
+        self.last_output_nm = self._clamp(0.0)
+        self.last_unclamped_nm = 0.0
+        self.last_step_invalid = False
+        self.n_invalid_inputs = 0
+
+    def step(self, q_ref_rad: float, q_meas_rad: float, dt_s: float) -> float:
+        """Advance one control period and return the clamped torque command.
+
+        Parameters
+        ----------
+        q_ref_rad : float
+            Crank angle reference [rad].
+        q_meas_rad : float
+            Measured crank angle [rad].
+        dt_s : float
+            Length of this period [s], > 0.
+
+        Returns
+        -------
+        float
+            Torque command [N m] within ``[u_min_nm, u_max_nm]``. On a non-finite input or
+            ``dt_s <= 0`` the previous command is returned unchanged, no state is updated,
+            ``last_step_invalid`` is set and ``n_invalid_inputs`` counts it.
+        """
+        try:
+            r, y, dt = float(q_ref_rad), float(q_meas_rad), float(dt_s)
+        except (TypeError, ValueError):
+            r = y = dt = math.nan
+        if not (math.isfinite(r) and math.isfinite(y) and math.isfinite(dt) and dt > 0.0):
+            self.last_step_invalid = True
+            self.n_invalid_inputs += 1
+            return self.last_output_nm
+        self.last_step_invalid = False
+        c = self.config
+
+        e = r - y
+        s = -y if c.derivative_on == "measurement" else e
+        s_prev = s if self._s_prev is None else self._s_prev
+        self.derivative_nm = (c.tf_s * self.derivative_nm + c.kd * (s - s_prev)) / (c.tf_s + dt)
+        self._s_prev = s
+
+        p = c.kp * e
+        di = c.ki * e * dt
+        v = p + self.integral_nm + di + self.derivative_nm
+        if c.antiwindup == "conditional_integration":
+            pushes_up = v > c.u_max_nm and di > 0.0
+            pushes_down = v < c.u_min_nm and di < 0.0
+            if pushes_up or pushes_down:
+                v -= di
+                di = 0.0
+        self.integral_nm += di
+        u = self._clamp(v)
+        if c.antiwindup == "back_calculation":
+            self.integral_nm += c.kb_per_s * dt * (u - v)
+
+        self.last_unclamped_nm = v
+        self.last_output_nm = u
+        return u

@@ -1,0 +1,464 @@
+r"""Nonlinear ERLS finite-element model of the flexible four-link mechanism.
+
+Equations of motion (paper eq. 4-6 with the centrifugal term ``M_C``; spec Section 4). With the
+ERLS nodal vector ``r(q)``, ``r' = S q'``, ``r'' = S q'' + S2 q'^2`` (``S2 = dS/dq``) and, per
+link ``l`` with angle ``th_l(q)``,
+
+.. math::
+    M = \sum_e T_e^T M_{loc} T_e,\quad K = \sum_e T_e^T K_{loc} T_e,\quad
+    M_G = \dot q\,G_1,\quad M_C = \dot q^2 G_2 + \ddot q\,G_1
+
+    G_1 = \sum_l \theta_l' A_{1,l},\qquad G_2 = \sum_l (\theta_l'^2 A_{2,l} + \theta_l'' A_{1,l})
+
+the inertia force on the full elastic vector ``u_f = [u, 0]`` (the crank rotation at A is zero) is
+
+.. math::
+    f_{in} = M (S\ddot q + S_2\dot q^2 + \ddot u_f) + 2 M_G \dot u_f + M_C u_f
+
+and the equations are, on the free elastic rows and on the q row,
+
+.. math::
+    f_{in} + (\alpha M + \beta K)\dot u_f + K u_f = 0, \qquad
+    S^T (f_{in} + \alpha M \dot u_f) + J_m \ddot q = \tau
+
+The ``q''``-proportional part of ``M_C u`` is kept on the left-hand side, so this is the explicit
+ODE ``x' = f(x, tau)`` with ``x = [u', q', u, q]``.
+
+Speed: ``T^T X T`` is a trigonometric polynomial of degree two in the element angle, so every
+configuration-dependent matrix is an exact linear combination of ``5 x 3`` constant matrices
+(basis ``1, cos th, sin th, cos 2th, sin 2th`` per link), precomputed once.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flexmpc_ros.model.elements import erls_local_matrices, transform
+from flexmpc_ros.model.kinematics import LinkAngles, link_angles
+from flexmpc_ros.model.linear import LinearSystem
+from flexmpc_ros.params import PlantParams
+
+CRANK, COUPLER, FOLLOWER = 0, 1, 2
+LINK_NAMES = ("crank", "coupler", "follower")
+_FIXED = -1
+
+
+@dataclass(frozen=True)
+class _Node:
+    link: int        # link the node's position is computed on
+    s: float         # fraction along that link from its base (A, B or D)
+    x: int           # full-vector index of the X translation (or _FIXED)
+    y: int
+
+
+@dataclass(frozen=True)
+class _Element:
+    link: int
+    length: float
+    dofs: tuple[int, int, int, int, int, int]   # full-vector indices (or _FIXED)
+
+
+class Mesh:
+    """DOF layout for a mesh of ``n1 / n2 / n3`` elements on crank / coupler / follower.
+
+    The first 12 elastic coordinates are the spec's ``u1..u12`` for any mesh; extra nodes of a
+    finer mesh append ``x, y, rotation`` triples (``u13...``) crank first, then coupler, then
+    follower. The full vector has one more entry at the end: the crank rotation at A, held at 0.
+    """
+
+    def __init__(self, p: PlantParams):
+        n1, n2, n3 = p.n_el_crank, p.n_el_coupler, p.n_el_follower
+        labels = [
+            "B x", "B y", "crank rotation at B", "coupler rotation at B",
+            "C x", "C y", "coupler rotation at C", "follower rotation at C",
+            "M x (follower mid-span)", "M y (follower mid-span)", "rotation at M",
+            "follower rotation at D",
+        ]
+        nxt = 12
+
+        def new_node(label: str) -> tuple[int, int, int]:
+            nonlocal nxt
+            idx = (nxt, nxt + 1, nxt + 2)
+            labels.extend([f"{label} x", f"{label} y", f"{label} rotation"])
+            nxt += 3
+            return idx
+
+        crank_int = [new_node(f"crank node {k}") for k in range(1, n1)]
+        coupler_int = [new_node(f"coupler node {k}") for k in range(1, n2)]
+        half = n3 // 2
+        follower_int = {k: new_node(f"follower node {k}") for k in range(1, n3) if k != half}
+        self.n_elastic = nxt
+        rot_a = nxt  # the zeroed crank rotation at A: last entry of the full vector
+        self.n_full = nxt + 1
+        self.labels = tuple(labels)
+        self.names = tuple(f"u{i + 1}" for i in range(self.n_elastic))
+        self.index = {name: i for i, name in enumerate(self.names)}
+
+        nodes: list[_Node] = []
+        elements: list[_Element] = []
+
+        def chain(link, length, n, start, end, interior):
+            # start/end: (x, y, rot_of_this_link_at_that_end); interior: list of (x, y, rot)
+            pts = [start] + list(interior) + [end]
+            for k in range(n):
+                a, b = pts[k], pts[k + 1]
+                elements.append(_Element(link, length / n, (a[0], a[1], a[2], b[0], b[1], b[2])))
+            for k, pt in enumerate(pts):
+                if pt[0] != _FIXED:
+                    nodes.append(_Node(link, k / n, pt[0], pt[1]))
+
+        chain(CRANK, p.L1, n1, (_FIXED, _FIXED, rot_a), (0, 1, 2), crank_int)
+        chain(COUPLER, p.L2, n2, (0, 1, 3), (4, 5, 6), coupler_int)
+        fol_interior = [follower_int[k] if k != half else (8, 9, 10) for k in range(1, n3)]
+        chain(FOLLOWER, p.L3, n3, (_FIXED, _FIXED, 11), (4, 5, 7), fol_interior)
+        # shared joints appear on two links; keep each translation once (B, C on the crank and
+        # coupler resp. the coupler: their positions agree by loop closure)
+        seen: set[int] = set()
+        self.nodes: list[_Node] = []
+        for nd in nodes:
+            if nd.x not in seen:
+                seen.add(nd.x)
+                self.nodes.append(nd)
+        self.elements = elements
+        # rotation entries of the full vector and the link each belongs to
+        self.rotations: dict[int, int] = {}
+        for el in elements:
+            for r in (el.dofs[2], el.dofs[5]):
+                self.rotations[r] = el.link
+
+
+@dataclass(frozen=True)
+class Configuration:
+    """Configuration-dependent quantities at one crank angle (full-vector indexing).
+
+    ``M, K, G1, G2`` have shape ``(n_full, n_full)``; ``S, S2`` shape ``(n_full,)``. ``G1`` and
+    ``G2`` already contain the factors ``th_l'`` (resp. ``th_l'^2``, ``th_l''``).
+    """
+
+    q: float
+    angles: LinkAngles
+    M: np.ndarray
+    K: np.ndarray
+    G1: np.ndarray
+    G2: np.ndarray
+    S: np.ndarray
+    S2: np.ndarray
+
+
+class ErlsModel:
+    """The nonlinear ERLS model: ``f(x, tau)``, its pieces and its linearization.
+
+    Parameters
+    ----------
+    params : PlantParams
+        Physical parameters and mesh.
+
+    Attributes
+    ----------
+    n_elastic : int
+        Number of free elastic coordinates (12 for the paper's mesh).
+    nstates : int
+        ``2 * (n_elastic + 1)``; state ``x = [u' (n_elastic), q', u (n_elastic), q]``.
+    state_names : tuple of str
+        ``du1..duN, dq, u1..uN, q``.
+    """
+
+    def __init__(self, params: PlantParams | None = None):
+        self.params = p = params or PlantParams()
+        self.mesh = mesh = Mesh(p)
+        self.n_elastic = n = mesh.n_elastic
+        self.n_full = nf = mesh.n_full
+        self.ndof = n + 1
+        self.nstates = 2 * (n + 1)
+        self.state_names = (
+            tuple(f"d{name}" for name in mesh.names) + ("dq",) + mesh.names + ("q",)
+        )
+        self._lengths = (p.L1, p.L2, p.L3, p.L4)
+        # --- constant basis matrices: X_l(th) = sum_b g_b(th) BX[l, b]
+        kinds = ("M", "K", "A1", "A2")
+        basis = {k: np.zeros((3, 5, nf, nf)) for k in kinds}
+        thetas = 2 * np.pi * np.arange(5) / 5
+        # g(th) = [1, cos, sin, cos2, sin2] at the sample angles -> invertible 5x5
+        G = np.stack([np.ones(5), np.cos(thetas), np.sin(thetas),
+                      np.cos(2 * thetas), np.sin(2 * thetas)], axis=1)
+        Ginv = np.linalg.inv(G)
+        for el in mesh.elements:
+            loc = erls_local_matrices(el.length, p.m, p.EA, p.EJ)
+            idx = np.array(el.dofs)
+            keep = idx != _FIXED
+            ii = idx[keep]
+            for k in kinds:
+                samples = np.zeros((5, nf, nf))
+                for j, th in enumerate(thetas):
+                    T = transform(th)
+                    Xg = T.T @ loc[k] @ T
+                    samples[j][np.ix_(ii, ii)] = Xg[np.ix_(keep, keep)]
+                basis[k][el.link] += np.einsum("bj,jmn->bmn", Ginv, samples)
+        # stack for one matmul: rows [M(15), K(15), A1(15), A2(15)]
+        self._basis = np.concatenate(
+            [basis[k].reshape(15, nf * nf) for k in kinds], axis=0
+        )  # (60, nf*nf)
+        # --- node sensitivities: each translation is base_l(q) + s * L_l * e(th_l)
+        self._node_rows = [(nd.link, nd.s, nd.x, nd.y) for nd in mesh.nodes]
+        self._rot_rows = np.array(sorted(mesh.rotations))
+        self._rot_link = np.array([mesh.rotations[r] for r in self._rot_rows])
+        self.i_u9 = mesh.index["u9"]
+        self.i_u10 = mesh.index["u10"]
+        self.i_q = n  # q within z = [u, q]
+
+    # ------------------------------------------------------------------ kinematics
+    def angles(self, q: float) -> LinkAngles:
+        """Link angles and their q-derivatives (``DeadPointError`` near dead points)."""
+        return link_angles(q, *self._lengths)
+
+    def sensitivities(self, ang: LinkAngles) -> tuple[np.ndarray, np.ndarray]:
+        """``S = dr/dq`` and ``S2 = d2r/dq2`` on the full vector, each ``(n_full,)``."""
+        L1, L2, L3, _ = self._lengths
+        th, d1, d2 = ang.th, ang.dth, ang.ddth
+        S = np.zeros(self.n_full)
+        S2 = np.zeros(self.n_full)
+        e = [(math.cos(t), math.sin(t)) for t in th]
+        # base points: crank and follower bases are fixed; the coupler's base is B
+        lengths = (L1, L2, L3)
+        dB = (-L1 * e[0][1], L1 * e[0][0])
+        ddB = (-L1 * e[0][0], -L1 * e[0][1])
+        for link, s, ix, iy in self._node_rows:
+            c, sn = e[link]
+            Ls = s * lengths[link]
+            # d/dq (Ls e(th)) = Ls th' e_perp ; d2/dq2 = Ls (th'' e_perp - th'^2 e)
+            vx, vy = -Ls * d1[link] * sn, Ls * d1[link] * c
+            ax = Ls * (-d2[link] * sn - d1[link] ** 2 * c)
+            ay = Ls * (d2[link] * c - d1[link] ** 2 * sn)
+            if link == COUPLER:
+                vx, vy, ax, ay = vx + dB[0], vy + dB[1], ax + ddB[0], ay + ddB[1]
+            S[ix], S[iy], S2[ix], S2[iy] = vx, vy, ax, ay
+        d1a, d2a = np.array(d1), np.array(d2)
+        S[self._rot_rows] = d1a[self._rot_link]
+        S2[self._rot_rows] = d2a[self._rot_link]
+        return S, S2
+
+    def configuration(self, q: float) -> Configuration:
+        """Evaluate every configuration-dependent matrix at crank angle ``q`` [rad]."""
+        ang = self.angles(q)
+        th = np.asarray(ang.th)
+        g = np.empty((3, 5))
+        g[:, 0] = 1.0
+        g[:, 1] = np.cos(th)
+        g[:, 2] = np.sin(th)
+        g[:, 3] = np.cos(2 * th)
+        g[:, 4] = np.sin(2 * th)
+        d1 = np.asarray(ang.dth)[:, None]
+        d2 = np.asarray(ang.ddth)[:, None]
+        w = np.zeros((4, 60))
+        w[0, 0:15] = g.ravel()                       # M
+        w[1, 15:30] = g.ravel()                      # K
+        w[2, 30:45] = (g * d1).ravel()               # G1 = sum th' A1
+        w[3, 30:45] = (g * d2).ravel()               # G2 = sum th'' A1 + th'^2 A2
+        w[3, 45:60] = (g * d1 * d1).ravel()
+        nf = self.n_full
+        mats = (w @ self._basis).reshape(4, nf, nf)
+        S, S2 = self.sensitivities(ang)
+        return Configuration(q, ang, mats[0], mats[1], mats[2], mats[3], S, S2)
+
+    # ------------------------------------------------------------------ dynamics
+    def split(self, x: np.ndarray):
+        """``(du, dq, u, q)`` views of a state vector."""
+        n = self.n_elastic
+        return x[:n], x[n], x[n + 1: 2 * n + 1], x[2 * n + 1]
+
+    def mass_and_force(self, x: np.ndarray, tau: float, cfg: Configuration | None = None):
+        """Left-hand matrix and right-hand side of the ERLS equations at ``x``.
+
+        Returns
+        -------
+        A : ndarray, shape ``(n_elastic + 1, n_elastic + 1)``
+            Acts on ``[u'', q'']``.
+        b : ndarray, shape ``(n_elastic + 1,)``
+        """
+        p = self.params
+        n = self.n_elastic
+        du, dq, u, q = self.split(x)
+        if cfg is None:
+            cfg = self.configuration(q)
+        M, K, G1, G2, S, S2 = cfg.M, cfg.K, cfg.G1, cfg.G2, cfg.S, cfg.S2
+        uf = np.append(u, 0.0)
+        duf = np.append(du, 0.0)
+        MS = M @ S
+        G1u = G1 @ uf
+        Mdu = M @ duf
+        h = (M @ S2) * dq * dq + 2.0 * dq * (G1 @ duf) + dq * dq * (G2 @ uf)
+        A = np.empty((n + 1, n + 1))
+        A[:n, :n] = M[:n, :n]
+        A[:n, n] = MS[:n] + G1u[:n]
+        A[n, :n] = MS[:n]
+        A[n, n] = S @ MS + S @ G1u + p.J_m
+        b = np.empty(n + 1)
+        b[:n] = -(h + p.alpha * Mdu + p.beta * (K @ duf) + K @ uf)[:n]
+        b[n] = tau - S @ (h + p.alpha * Mdu)
+        return A, b
+
+    def f(self, x: np.ndarray, tau: float) -> np.ndarray:
+        """State derivative ``x' = f(x, tau)``, shape ``(nstates,)``."""
+        A, b = self.mass_and_force(x, tau)
+        acc = np.linalg.solve(A, b)
+        n1 = self.n_elastic + 1
+        return np.concatenate([acc, x[:n1]])
+
+    def frozen_coefficients(self, x_m: np.ndarray, acc_m: np.ndarray, cfg: Configuration):
+        r"""Second-order system tangent to the ERLS equations at the point ``x_m``.
+
+        With ``z = [u, q]`` the equations are replaced, over a short interval around ``x_m``, by
+
+        .. math:: M_b \ddot z + D_b \dot z + K_b z + c = \tau e_q
+
+        where every configuration-dependent matrix is frozen at ``q_m`` and the velocity
+        products (``q'^2``, ``q' u'``, ``q'^2 u``, ``q'' u``) are replaced by their tangents at
+        ``(q'_m, u'_m, u_m, q''_m)``; ``acc_m = [u''_m, q''_m]`` is the predicted acceleration.
+
+        Returns ``(Mb, Db, Kb, c)``; shapes ``(ndof, ndof)`` x3 and ``(ndof,)``.
+        """
+        p = self.params
+        n = self.n_elastic
+        du, dq, u, _ = self.split(x_m)
+        ddq = acc_m[n]
+        M, K, G1, G2, S, S2 = cfg.M, cfg.K, cfg.G1, cfg.G2, cfg.S, cfg.S2
+        uf = np.append(u, 0.0)
+        duf = np.append(du, 0.0)
+        MS = M @ S
+        MS2 = M @ S2
+        G1u = G1 @ uf
+        G1du = G1 @ duf
+        G2u = G2 @ uf
+        # inertia = M S q'' + M u'' + G1 u_m q'' + h_v q' + Hdu u' + Hu u + c_full
+        h_v = 2.0 * dq * MS2 + 2.0 * G1du + 2.0 * dq * G2u
+        Hdu = 2.0 * dq * G1
+        Hu = dq * dq * G2 + ddq * G1
+        c_full = -dq * dq * MS2 - 2.0 * dq * G1du - 2.0 * dq * dq * G2u - ddq * G1u
+        D_rows = Hdu + p.alpha * M        # u' part, shared by both row kinds
+        Mb = np.empty((n + 1, n + 1))
+        Db = np.empty((n + 1, n + 1))
+        Kb = np.zeros((n + 1, n + 1))
+        Mb[:n, :n] = M[:n, :n]
+        Mb[:n, n] = MS[:n] + G1u[:n]
+        Mb[n, :n] = MS[:n]
+        Mb[n, n] = S @ MS + S @ G1u + p.J_m
+        Db[:n, :n] = D_rows[:n, :n] + p.beta * K[:n, :n]
+        Db[:n, n] = h_v[:n]
+        Db[n, :n] = S @ D_rows[:, :n]
+        Db[n, n] = S @ h_v
+        Kb[:n, :n] = Hu[:n, :n] + K[:n, :n]
+        Kb[n, :n] = S @ Hu[:, :n]
+        c = np.empty(n + 1)
+        c[:n] = c_full[:n]
+        c[n] = S @ c_full
+        return Mb, Db, Kb, c
+
+    # ------------------------------------------------------------------ outputs
+    def u_local(self, x: np.ndarray, name: str = "u10") -> float:
+        """Displacement of the follower mid-span in the follower's frame [m].
+
+        ``name="u10"``: transverse, ``-sin(th3) u9 + cos(th3) u10``; ``name="u9"``: axial.
+        """
+        _, _, u, q = self.split(x)
+        th3 = self.angles(q).th[FOLLOWER]
+        c, s = math.cos(th3), math.sin(th3)
+        u9, u10 = u[self.i_u9], u[self.i_u10]
+        if name == "u10":
+            return -s * u9 + c * u10
+        if name == "u9":
+            return c * u9 + s * u10
+        raise ValueError(f"name must be 'u9' or 'u10', got {name!r}")
+
+    def outputs(self, x: np.ndarray) -> np.ndarray:
+        """``[q, u10_local]``, shape ``(2,)``."""
+        return np.array([x[-1], self.u_local(x, "u10")])
+
+    def kinetic_energy(self, x: np.ndarray, cfg: Configuration | None = None) -> float:
+        r"""Kinetic energy :math:`\tfrac12 v^T M v + \tfrac12 J_m \dot q^2`, ``v = S q' + u_f'``."""
+        du, dq, _, q = self.split(x)
+        cfg = cfg or self.configuration(q)
+        v = cfg.S * dq + np.append(du, 0.0)
+        return 0.5 * v @ cfg.M @ v + 0.5 * self.params.J_m * dq * dq
+
+    def elastic_energy(self, x: np.ndarray, cfg: Configuration | None = None) -> float:
+        """Strain energy ``0.5 u^T K u`` [J]."""
+        _, _, u, q = self.split(x)
+        cfg = cfg or self.configuration(q)
+        uf = np.append(u, 0.0)
+        return 0.5 * uf @ cfg.K @ uf
+
+    # ------------------------------------------------------------------ linearization
+    def rest_matrices(self, q0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        r"""``Mbar, Dbar, Kbar`` of the linearization at rest at ``q0`` (spec Section 5).
+
+        .. math::
+            \bar M = \begin{bmatrix}M & MS\\ S^TM & S^TMS + J_m\end{bmatrix},\;
+            \bar D = \begin{bmatrix}\alpha M + \beta K & 0\\ \alpha S^T M & 0\end{bmatrix},\;
+            \bar K = \begin{bmatrix}K & 0\\ 0 & 0\end{bmatrix}
+        """
+        cfg = self.configuration(q0)
+        p = self.params
+        n = self.n_elastic
+        M, K, S = cfg.M, cfg.K, cfg.S
+        MS = M @ S
+        Mbar = np.empty((n + 1, n + 1))
+        Mbar[:n, :n] = M[:n, :n]
+        Mbar[:n, n] = MS[:n]
+        Mbar[n, :n] = MS[:n]
+        Mbar[n, n] = S @ MS + p.J_m
+        Dbar = np.zeros((n + 1, n + 1))
+        Dbar[:n, :n] = p.alpha * M[:n, :n] + p.beta * K[:n, :n]
+        Dbar[n, :n] = p.alpha * MS[:n]
+        Kbar = np.zeros((n + 1, n + 1))
+        Kbar[:n, :n] = K[:n, :n]
+        return Mbar, Dbar, Kbar
+
+    def output_matrix(self, q0: float) -> np.ndarray:
+        """``C`` of the outputs ``[q, u10_local]`` linearized at rest at ``q0``, ``(2, nstates)``."""
+        th3 = self.angles(q0).th[FOLLOWER]
+        C = np.zeros((2, self.nstates))
+        off = self.ndof
+        C[0, off + self.i_q] = 1.0
+        C[1, off + self.i_u9] = -math.sin(th3)
+        C[1, off + self.i_u10] = math.cos(th3)
+        return C
+
+    def linearize(self, q0: float = 0.0) -> LinearSystem:
+        """Continuous linear model about rest at ``q0`` (paper eq. 13-14), outputs ``[q, u10_local]``.
+
+        ``x' = F_lin x + G_lin tau``, ``y = H_lin x``.
+        """
+        Mbar, Dbar, Kbar = self.rest_matrices(q0)
+        nd = self.ndof
+        Minv = np.linalg.inv(Mbar)
+        A = np.zeros((2 * nd, 2 * nd))
+        A[:nd, :nd] = -Minv @ Dbar
+        A[:nd, nd:] = -Minv @ Kbar
+        A[nd:, :nd] = np.eye(nd)
+        B = np.zeros((2 * nd, 1))
+        B[:nd, 0] = Minv[:, -1]
+        return LinearSystem(
+            A, B, self.output_matrix(q0), np.zeros((2, 1)), None,
+            self.state_names, ("tau",), ("q", "u10_local"),
+        )
+
+    def reflected_inertia(self, q0: float = 0.0) -> float:
+        """Rigid inertia seen at the crank, ``S^T M S + J_m`` [kg m^2]."""
+        Mbar, _, _ = self.rest_matrices(q0)
+        return float(Mbar[-1, -1])
+
+    def natural_frequencies(self, q0: float = 0.0, locked: bool = False) -> np.ndarray:
+        """Undamped natural frequencies [Hz] of the linearization at ``q0``, ascending.
+
+        ``locked=False``: crank free (the first entry is the rigid mode, 0 Hz);
+        ``locked=True``: crank held at q0.
+        """
+        import scipy.linalg
+
+        Mbar, _, Kbar = self.rest_matrices(q0)
+        if locked:
+            Mbar, Kbar = Mbar[:-1, :-1], Kbar[:-1, :-1]
+        w2 = scipy.linalg.eigh(Kbar, Mbar, eigvals_only=True)
+        return np.sqrt(np.clip(w2, 0.0, None)) / (2 * np.pi)

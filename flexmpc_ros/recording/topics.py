@@ -1,0 +1,168 @@
+"""Topic names, message types, joint names and QoS presets of the flexmpc graph (plain data).
+
+This is the single source for ``docs/design.md``'s topics table. QoS profiles are plain dicts in
+rosbag2's ``offered_qos_profiles`` vocabulary (Jazzy, metadata version 9: string enums)::
+
+    {"history": "keep_last", "depth": 10, "reliability": "reliable", "durability": "volatile",
+     "deadline": {"sec": ..., "nsec": ...}, "lifespan": {...}, "liveliness": "automatic",
+     "liveliness_lease_duration": {...}, "avoid_ros_namespace_conventions": False}
+
+Durations equal to :data:`DURATION_INFINITE` mean "not set" (what an rmw reports for a publisher
+that left them at their defaults). The middleware layer turns these dicts into
+``rclpy.qos.QoSProfile``; nothing here imports rclpy.
+"""
+from __future__ import annotations
+
+import copy
+
+# ---- topic names -------------------------------------------------------------------------
+MEASUREMENT = "/flexmpc/measurement"
+PLANT_STATE = "/flexmpc/plant_state"
+STATE_ESTIMATE = "/flexmpc/state_estimate"
+TORQUE_COMMAND = "/flexmpc/torque_command"
+REFERENCE = "/flexmpc/reference"
+APPLIED_COMMAND = "/flexmpc/applied_command"
+DIAGNOSTICS = "/diagnostics"
+CLOCK = "/clock"
+
+# ---- message types -----------------------------------------------------------------------
+JOINT_STATE = "sensor_msgs/msg/JointState"
+DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+
+TOPIC_TYPES: dict[str, str] = {
+    MEASUREMENT: JOINT_STATE,
+    PLANT_STATE: JOINT_STATE,
+    STATE_ESTIMATE: JOINT_STATE,
+    TORQUE_COMMAND: JOINT_STATE,
+    REFERENCE: JOINT_STATE,
+    APPLIED_COMMAND: JOINT_STATE,
+    DIAGNOSTICS: DIAGNOSTIC_ARRAY,
+    CLOCK: CLOCK_TYPE,
+}
+
+JOINT_STATE_TOPICS: tuple[str, ...] = tuple(t for t, ty in TOPIC_TYPES.items() if ty == JOINT_STATE)
+
+# ---- joint names used in the JointState messages ------------------------------------------
+N_ELASTIC = 12
+MEASUREMENT_NAMES: tuple[str, ...] = ("crank", "follower_midspan")  # position [q, u10_local]
+ELASTIC_NAMES: tuple[str, ...] = tuple(f"u{i}" for i in range(1, N_ELASTIC + 1))
+PLANT_STATE_NAMES: tuple[str, ...] = ("q", *ELASTIC_NAMES, "u9_local", "u10_local")
+STATE_ESTIMATE_NAMES: tuple[str, ...] = ("q", *ELASTIC_NAMES)  # + disturbance names appended
+COMMAND_NAMES: tuple[str, ...] = ("crank",)  # torque_command, applied_command, reference
+
+# ---- QoS ---------------------------------------------------------------------------------
+#: rmw's RMW_DURATION_INFINITE as rosbag2 writes it (sec = INT64_MAX // 1e9, nsec = remainder)
+DURATION_INFINITE: dict[str, int] = {"sec": 9223372036, "nsec": 854775807}
+
+QOS_KEYS: tuple[str, ...] = (
+    "history",
+    "depth",
+    "reliability",
+    "durability",
+    "deadline",
+    "lifespan",
+    "liveliness",
+    "liveliness_lease_duration",
+    "avoid_ros_namespace_conventions",
+)
+HISTORY_VALUES = ("system_default", "keep_last", "keep_all", "unknown")
+RELIABILITY_VALUES = ("system_default", "reliable", "best_effort", "unknown", "best_available")
+DURABILITY_VALUES = ("system_default", "transient_local", "volatile", "unknown", "best_available")
+LIVELINESS_VALUES = (
+    "system_default", "automatic", "manual_by_node", "manual_by_topic", "unknown",
+    "best_available",
+)
+
+
+def qos_profile(
+    *,
+    reliability: str = "reliable",
+    durability: str = "volatile",
+    history: str = "keep_last",
+    depth: int = 10,
+) -> dict:
+    """A complete QoS dict (all rosbag2 keys) with unset deadline, lifespan and lease.
+
+    Raises
+    ------
+    ValueError
+        For an unknown policy name or a negative depth.
+    """
+    for key, value, allowed in (
+        ("history", history, HISTORY_VALUES),
+        ("reliability", reliability, RELIABILITY_VALUES),
+        ("durability", durability, DURABILITY_VALUES),
+    ):
+        if value not in allowed:
+            raise ValueError(f"QoS {key} must be one of {allowed}, got {value!r}")
+    if not isinstance(depth, int) or isinstance(depth, bool) or depth < 0:
+        raise ValueError(f"QoS depth must be an integer >= 0, got {depth!r}")
+    return {
+        "history": history,
+        "depth": depth,
+        "reliability": reliability,
+        "durability": durability,
+        "deadline": dict(DURATION_INFINITE),
+        "lifespan": dict(DURATION_INFINITE),
+        "liveliness": "automatic",
+        "liveliness_lease_duration": dict(DURATION_INFINITE),
+        "avoid_ros_namespace_conventions": False,
+    }
+
+
+TOPIC_QOS: dict[str, dict] = {
+    MEASUREMENT: qos_profile(),
+    PLANT_STATE: qos_profile(),
+    STATE_ESTIMATE: qos_profile(),
+    TORQUE_COMMAND: qos_profile(),
+    REFERENCE: qos_profile(durability="transient_local", depth=1),
+    APPLIED_COMMAND: qos_profile(),
+    DIAGNOSTICS: qos_profile(),
+    CLOCK: qos_profile(reliability="best_effort", depth=1),
+}
+
+
+def default_qos(topic: str) -> dict:
+    """A copy of the preset QoS of ``topic`` (reliable, volatile, keep last 10 if not listed)."""
+    return copy.deepcopy(TOPIC_QOS[topic]) if topic in TOPIC_QOS else qos_profile()
+
+
+def validate_qos(qos: dict) -> dict:
+    """Check a QoS dict and return a complete copy (missing keys from the reliable default).
+
+    Raises
+    ------
+    ValueError
+        Naming the offending key and value.
+    """
+    if not isinstance(qos, dict):
+        raise ValueError(f"QoS must be a dict, got {type(qos).__name__}")
+    unknown = set(qos) - set(QOS_KEYS)
+    if unknown:
+        raise ValueError(f"unknown QoS keys {sorted(unknown)}; expected a subset of {QOS_KEYS}")
+    out = qos_profile(
+        reliability=qos.get("reliability", "reliable"),
+        durability=qos.get("durability", "volatile"),
+        history=qos.get("history", "keep_last"),
+        depth=qos.get("depth", 10),
+    )
+    liveliness = qos.get("liveliness", "automatic")
+    if liveliness not in LIVELINESS_VALUES:
+        raise ValueError(f"QoS liveliness must be one of {LIVELINESS_VALUES}, got {liveliness!r}")
+    out["liveliness"] = liveliness
+    for key in ("deadline", "lifespan", "liveliness_lease_duration"):
+        if key in qos:
+            d = qos[key]
+            if (
+                not isinstance(d, dict)
+                or set(d) != {"sec", "nsec"}
+                or not all(isinstance(d[k], int) and d[k] >= 0 for k in ("sec", "nsec"))
+            ):
+                raise ValueError(f"QoS {key} must be {{'sec': int>=0, 'nsec': int>=0}}, got {d!r}")
+            out[key] = {"sec": d["sec"], "nsec": d["nsec"]}
+    avoid = qos.get("avoid_ros_namespace_conventions", False)
+    if not isinstance(avoid, bool):
+        raise ValueError(f"QoS avoid_ros_namespace_conventions must be a bool, got {avoid!r}")
+    out["avoid_ros_namespace_conventions"] = avoid
+    return out
