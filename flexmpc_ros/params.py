@@ -70,9 +70,17 @@ class PlantParams:
     n_el_coupler: int = _f(1, "finite elements on the coupler", "", 1, 16)
     n_el_follower: int = _f(2, "finite elements on the follower (even: a node at mid-span)",
                             "", 2, 16)
+    erls_zeroed: str = field(default="B_y", metadata={
+        "doc": "elastic coordinate held at zero to define the ERLS: 'B_y' (Y translation of the "
+               "crank tip B: q is the crank's chord angle, the default) or 'A_rotation' (the "
+               "spec's choice: q is the hub angle); see docs/model.md", "unit": ""})
 
     def __post_init__(self):
         validate_fields(self)
+        if self.erls_zeroed not in ("B_y", "A_rotation"):
+            raise ValueError(
+                f"PlantParams.erls_zeroed must be 'B_y' or 'A_rotation', got {self.erls_zeroed!r}"
+            )
         if self.n_el_follower % 2:
             raise ValueError(
                 f"PlantParams.n_el_follower must be even (the sensor node sits at mid-span), "

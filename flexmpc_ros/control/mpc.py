@@ -57,6 +57,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import osqp
+import scipy.linalg
 import scipy.sparse as sp
 
 from flexmpc_ros.model.linear import LinearSystem
@@ -117,6 +118,10 @@ def _validate(obj) -> None:
             raise ValueError(f"{name}.{f.name} must be <= {hi}{unit}, got {v!r}")
 
 
+#: Choices of :attr:`MpcConfig.qp_variables`.
+QP_VARIABLES = ("levels", "moves", "whitened")
+
+
 @dataclass(frozen=True)
 class MpcConfig:
     """Horizons, weights, limits and solver settings of :class:`MpcController`.
@@ -133,8 +138,8 @@ class MpcConfig:
                     0.0, 1e15)
     w_u10: float = _f(1.0e5, "weight on the squared mid-span deflection u10_local^2", "1/m^2",
                       0.0, 1e20)
-    w_dtau: float = _f(1.0e-4, "weight on the squared torque move dtau^2", "1/(N m)^2",
-                       0.0, 1e15)
+    w_dtau: float = _f(1.0e-4, "weight on the squared torque move dtau^2 (> 0: keeps the "
+                       "Hessian positive definite)", "1/(N m)^2", 0.0, 1e15, lo_open=True)
     w_tau: float = _f(0.0, "weight on the squared torque tau^2 over the prediction horizon",
                       "1/(N m)^2", 0.0, 1e15)
     tau_max_nm: float = _f(5.0, "hard torque limit |tau| <= tau_max", "N m", 0.0, 1e6,
@@ -147,27 +152,37 @@ class MpcConfig:
                           "rad")
     u10_max_m: float = _f(math.inf, "soft limit |u10_local| <= u10_max on the predicted "
                           "deflection (inf: none)", "m", 0.0, math.inf, lo_open=True)
-    soft_q_l1: float = _f(1.0e4, "exact (l1) penalty on the q-limit slack", "1/rad", 0.0, 1e20)
-    soft_q_l2: float = _f(1.0e2, "quadratic penalty on the q-limit slack", "1/rad^2", 0.0, 1e20)
-    soft_u10_l1: float = _f(1.0e7, "exact (l1) penalty on the u10-limit slack", "1/m",
-                            0.0, 1e25)
-    soft_u10_l2: float = _f(1.0e7, "quadratic penalty on the u10-limit slack", "1/m^2",
-                            0.0, 1e25)
+    soft_q_l1: float = _f(1.0e2, "exact (l1) penalty on the q-limit slack; must exceed the "
+                          "limit's multiplier (about 2 w_q hp |r - q_limit|); larger slows OSQP",
+                          "1/rad", 0.0, 1e20)
+    soft_q_l2: float = _f(1.0e2, "quadratic penalty on the q-limit slack", "1/rad^2", 0.0, 1e20,
+                          lo_open=True)
+    soft_u10_l1: float = _f(3.0e4, "exact (l1) penalty on the u10-limit slack (see soft_q_l1)",
+                            "1/m", 0.0, 1e25)
+    soft_u10_l2: float = _f(1.0e6, "quadratic penalty on the u10-limit slack", "1/m^2",
+                            0.0, 1e25, lo_open=True)
+    soft_stride: int = _f(1, "soft limits are imposed every soft_stride-th prediction step "
+                          "(and always at the last)", "steps", 1, 1000)
     delay_steps: int = _f(0, "periods between measurement and applied torque the model "
                           "accounts for (0 or 1)", "steps", 0, 1)
     max_consecutive_failures: int = _f(10, "consecutive failed steps after which the result "
                                        "asks for a safe stop", "steps", 1, 10**9)
-    eps_abs: float = _f(1.0e-5, "OSQP absolute tolerance (on the normalized QP)", "",
-                        0.0, 1.0, lo_open=True)
-    eps_rel: float = _f(1.0e-5, "OSQP relative tolerance", "", 0.0, 1.0)
-    max_iter: int = _f(200, "OSQP iteration limit per solve", "", 1, 10**7)
+    eps_abs: float = _f(1.0e-5, "OSQP absolute tolerance (the cost is normalized to a largest "
+                        "Hessian diagonal of 1)", "", 0.0, 1.0, lo_open=True)
+    eps_rel: float = _f(1.0e-4, "OSQP relative tolerance", "", 0.0, 1.0)
+    max_iter: int = _f(400, "OSQP iteration limit per solve", "", 1, 10**7)
     time_limit_s: float = _f(0.0, "OSQP run-time limit per solve (0: none)", "s", 0.0, 1e3)
     check_termination: int = _f(5, "OSQP checks convergence every this many iterations", "",
                                 1, 10**6)
     rho: float = _f(0.1, "OSQP initial ADMM step rho", "", 0.0, 1e6, lo_open=True)
+    alpha: float = _f(1.6, "OSQP over-relaxation", "", 0.0, 2.0, lo_open=True)
+    osqp_scaling: int = _f(0, "OSQP Ruiz equilibration passes (0: the QP is already "
+                           "equilibrated here)", "", 0, 100)
     adaptive_rho: bool = _f(True, "OSQP adapts rho (refactorizes when it does)")
     polish: bool = _f(False, "OSQP solution polishing (exact active set; slower)")
     warm_start: bool = _f(True, "warm-start OSQP from its previous solution")
+    qp_variables: str = _f("levels", "the solver's variables: 'levels' (the torques "
+                           "tau(k..k+hc-1)), 'moves' (dtau) or 'whitened' (R dtau, 2H = R^T R)")
     q_output: str = _f("q", "name of the crank-angle output of the prediction model")
     u10_output: str = _f("u10_local", "name of the mid-span deflection output")
 
@@ -180,6 +195,10 @@ class MpcConfig:
                 f"MpcConfig.q_min_rad must be < q_max_rad = {self.q_max_rad} rad, "
                 f"got {self.q_min_rad}"
             )
+        if self.qp_variables not in QP_VARIABLES:
+            raise ValueError(
+                f"MpcConfig.qp_variables must be one of {QP_VARIABLES}, got {self.qp_variables!r}"
+            )
         if self.w_q + self.w_u10 + self.w_dtau + self.w_tau <= 0.0:
             raise ValueError(
                 "MpcConfig: at least one of w_q, w_u10, w_dtau, w_tau must be > 0, got all 0"
@@ -191,9 +210,13 @@ WEIGHT_FIELDS = ("w_q", "w_u10", "w_dtau", "w_tau", "soft_q_l1", "soft_q_l2", "s
                  "soft_u10_l2")
 #: Config fields :meth:`MpcController.update_limits` may change.
 LIMIT_FIELDS = ("tau_max_nm", "dtau_max_nm", "q_min_rad", "q_max_rad", "u10_max_m")
+#: Config fields :meth:`MpcController.update_solver_settings` may change, with OSQP's names.
+SOLVER_FIELDS = {"eps_abs": "eps_abs", "eps_rel": "eps_rel", "max_iter": "max_iter",
+                 "time_limit_s": "time_limit", "check_termination": "check_termination",
+                 "alpha": "alpha", "polish": "polishing", "warm_start": "warm_starting"}
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class MpcResult:
     """Outcome of one :meth:`MpcController.step`.
 
@@ -283,23 +306,35 @@ class MpcController:
 
     Notes
     -----
-    Decision vector of the QP, ``nv = hc + 2`` entries::
+    The cost in the moves is :math:`\Delta\mathcal U^T H \Delta\mathcal U + 2 (G s + g_r r)^T
+    \Delta\mathcal U` + const, with ``s = [x_hat, tau_prev]``. For ADMM's sake the QP is
+    *whitened*: with the Cholesky factor :math:`2H = R^T R` the solver works on
+    :math:`v = R\,\Delta\mathcal U` (so OSQP's ``P`` is the identity), the slacks are scaled the
+    same way (:math:`\sigma = \theta / \sqrt{2\rho_2}`), and every constraint row is scaled to
+    unit norm. The minimizer is the same; OSQP then converges in a few tens of iterations
+    where the raw condensed QP (near-collinear move columns) needs hundreds.
 
-        theta = [ dtau_0 ... dtau_{hc-1} | sigma_q | sigma_u ]
-                  torque moves [N m]       q slack [rad]   u10 slack / u10_scale [-]
+    Decision vector ``theta`` (``nv = hc + [q limits] + [u10 limit]`` entries)::
 
-    Constraint rows ``A theta`` (blocks present only where the limit is finite)::
+        theta = [ v_0 ... v_{hc-1} | th_q        | th_u        ]
+                  R dU (whitened)    q slack       u10 slack      (slacks only if the limit
+                                     sqrt(2 l2_q)  sqrt(2 l2_u)    is finite)
+                                     * sigma_q     * sigma_u
 
-        rows                 A block                    bounds
-        tau   (hc)           L (lower-triangular ones)  -tau_max - tau_prev .. tau_max - tau_prev
-        box   (hc + 2)       I                          [-dtau_max]*hc, 0, 0 .. [dtau_max]*hc, inf, inf
-        q_hi  (hp)           [Theta_q, -1, 0]           -inf .. q_max - Psi_q s
-        q_lo  (hp)           [Theta_q, +1, 0]           q_min - Psi_q s .. inf
-        u_hi  (hp)           [Theta_u/us, 0, -1]        -inf .. (u10_max - Psi_u s)/us
-        u_lo  (hp)           [Theta_u/us, 0, +1]        (-u10_max - Psi_u s)/us .. inf
+    Constraint rows (each row then divided by its norm ``E``; ``Ri = R^-1``, ``L`` the
+    lower-triangular matrix of ones)::
 
-    with ``s = [x_hat, tau_prev]`` and ``us`` the u10 scale (``u10_max_m`` when the rows were
-    built). ``P`` and ``A`` are built once; a step writes only ``q``, ``l``, ``u``.
+        rows          A block                    bounds (lower .. upper)
+        tau   (hc)    [L Ri, 0]                  -tau_max - tau_prev .. tau_max - tau_prev
+        box   (hc)    [Ri, 0]                    -dtau_max .. dtau_max
+        slack (0-2)   [0, I]                     0 .. inf
+        q_hi  (hp)    [Theta_q Ri, -1/sq_q]      -inf .. q_max - Psi_q s
+        q_lo  (hp)    [Theta_q Ri, +1/sq_q]      q_min - Psi_q s .. inf
+        u_hi  (hp)    [Theta_u Ri, -1/sq_u]      -inf .. u10_max - Psi_u s
+        u_lo  (hp)    [Theta_u Ri, +1/sq_u]      -u10_max - Psi_u s .. inf
+
+    ``P`` and ``A`` are set up once (``A`` changes only when the weights do:
+    ``update(Ax=...)``); a step writes only ``q``, ``l``, ``u``.
     """
 
     def __init__(self, sys: LinearSystem, config: MpcConfig | None = None):
@@ -319,7 +354,7 @@ class MpcController:
         self._nx = sys.nstates
         self._np = sys.noutputs
         self._build_prediction()
-        self._build_cost()
+        self._build_qp()
         self._setup_solver()
         self.reset()
 
@@ -344,9 +379,13 @@ class MpcController:
         """Torque returned by the last step [N m] (the default ``u_prev_nm``)."""
         return self._u_last
 
+    #: Steps taken since :meth:`reset`.
     n_steps: int
+    #: Steps that applied the fallback (failed solve or invalid input).
     n_fallbacks: int
+    #: Fallback steps in a row (0 after a successful solve).
     consecutive_failures: int
+    #: Steps with a non-finite ``x_hat``, reference or previous torque.
     n_invalid_inputs: int
 
     def reset(self, u_prev_nm: float = 0.0) -> None:
@@ -371,6 +410,7 @@ class MpcController:
 
     # ------------------------------------------------------------------ build
     def _build_prediction(self) -> None:
+        """Prediction maps of outputs and torques in ``s = [x_hat, tau_prev]`` and ``dU``."""
         cfg, sys = self._cfg, self._sys
         n, hp, hc = self._nx, cfg.hp, cfg.hc
         if cfg.delay_steps == 1:
@@ -392,89 +432,184 @@ class MpcController:
             T[:, nz] += T[:, n]
             Y = np.delete(Y, n, axis=-1)
             T = np.delete(T, n, axis=1)
-        ns = n + 1                       # s = [x_hat, tau_prev]
+        ns = n + 1
         self._ns = ns
         self._Fy = np.ascontiguousarray(Y[..., :ns].reshape(hp * self._np, ns))
         self._Ty = np.ascontiguousarray(Y[..., ns:].reshape(hp * self._np, hc))
         self._Fq, self._Tq = Y[:, self._iq, :ns], Y[:, self._iq, ns:]
         self._Fu, self._Tu = Y[:, self._iu, :ns], Y[:, self._iu, ns:]
         self._Ft, self._Tt = T[:, :ns], T[:, ns:]
-        self._s = np.zeros(ns)
+        # work vector of a step: z = [x_hat (n), tau_prev, v (hc, last solution), r]
+        self._z = np.zeros(ns + hc + 1)
 
-    def _build_cost(self) -> None:
-        """Hessian and linear-cost maps of the normalized QP from the weights."""
+    def _build_qp(self) -> None:
+        """Cost, constraint rows and bound constants of the QP from the config.
+
+        The moves are expressed in the solver's variables as ``dU = M v + m tau_prev``
+        (see :attr:`MpcConfig.qp_variables`); everything that depends on ``tau_prev`` through
+        ``m`` is folded into the ``tau_prev`` column of the maps of ``s``.
+        """
         cfg = self._cfg
-        hc = cfg.hc
+        hc, hp, nx, ns = cfg.hc, cfg.hp, self._nx, self._ns
         Tq, Tu, Tt = self._Tq, self._Tu, self._Tt
         H = (cfg.w_q * Tq.T @ Tq + cfg.w_u10 * Tu.T @ Tu + cfg.w_tau * Tt.T @ Tt
              + cfg.w_dtau * np.eye(hc))
-        # gradient of the cost w.r.t. dU is 2 (G s + g_r r)
         G = cfg.w_q * Tq.T @ self._Fq + cfg.w_u10 * Tu.T @ self._Fu + cfg.w_tau * Tt.T @ self._Ft
         g_r = -cfg.w_q * Tq.sum(axis=0)
-        self._u10_scale = cfg.u10_max_m if math.isfinite(cfg.u10_max_m) else 1.0e-3
-        us = self._u10_scale
-        # normalize so the largest Hessian diagonal is 1: tolerances then mean the same
-        # whatever the weights' overall scale (the minimizer is unchanged)
-        c = 1.0 / max(float(np.max(np.diag(2.0 * H))), 1e-300)
         self._H = H
-        self._cost_scale = c
-        self._G = np.ascontiguousarray(2.0 * c * G)
-        self._g_r = 2.0 * c * g_r
-        Pd = np.zeros((self._nv if hasattr(self, "_nv") else hc + 2,) * 2)
-        Pd[:hc, :hc] = 2.0 * c * H
-        Pd[hc, hc] = 2.0 * c * cfg.soft_q_l2
-        Pd[hc + 1, hc + 1] = 2.0 * c * cfg.soft_u10_l2 * us * us
-        self._P_dense = Pd
-        self._q_slack = c * np.array([cfg.soft_q_l1, cfg.soft_u10_l1 * us])
+        # normalize the cost (largest Hessian diagonal 1): tolerances then mean the same
+        # whatever the overall scale of the weights; the minimizer is unchanged
+        c = 1.0 / float(np.max(np.diag(2.0 * H)))
+        Hn = 2.0 * c * H
+        L = np.tril(np.ones((hc, hc)))                   # tau(k+j) = tau_prev + (L dU)_j
+        m = np.zeros(hc)
+        if cfg.qp_variables == "levels":                 # v = torques tau(k..k+hc-1)
+            M = np.eye(hc) - np.eye(hc, k=-1)
+            m[0] = -1.0
+            M_mask = M != 0
+        elif cfg.qp_variables == "whitened":             # v = R dU, Hn = R^T R
+            M = scipy.linalg.solve_triangular(np.linalg.cholesky(Hn).T, np.eye(hc))
+            M_mask = np.triu(np.ones((hc, hc), bool))
+        else:                                            # v = dU
+            M = np.eye(hc)
+            M_mask = M != 0
+        self._M, self._m_prev = M, m
+        Pm = M.T @ Hn @ M
+        # linear cost M^T (2c (G s + g_r r) + Hn m tau_prev) as one product with
+        # z = [x, tau_prev, v, r] (zero columns for v)
+        Gz = np.zeros((hc, ns + hc + 1))
+        Gz[:, :ns] = M.T @ (2.0 * c * G)
+        Gz[:, nx] += M.T @ (Hn @ m)
+        grw = M.T @ (2.0 * c * g_r)
+        Gz[:, -1] = grw
+        self._Gz = Gz
+        # predicted outputs [Psi, Upsilon + Theta m, Theta M] @ z[:ns + hc]
+        Fy = self._Fy.copy()
+        Fy[:, nx] += self._Ty @ m
+        self._Yz = np.ascontiguousarray(np.hstack([Fy, self._Ty @ M]))
 
-    def _P_csc(self) -> sp.csc_matrix:
-        """Upper triangle of P with a fixed pattern (dense hc block, slack diagonal)."""
-        hc, nv = self._cfg.hc, self._cfg.hc + 2
-        rows, cols = np.triu_indices(hc)
-        order = np.lexsort((rows, cols))        # CSC: column-major, rows sorted
-        rows, cols = rows[order], cols[order]
-        rows = np.concatenate([rows, [hc, hc + 1]])
-        cols = np.concatenate([cols, [hc, hc + 1]])
-        self._P_rows, self._P_cols = rows, cols
-        indptr = np.searchsorted(cols, np.arange(nv + 1))
-        return sp.csc_matrix((self._P_dense[rows, cols], rows, indptr), shape=(nv, nv))
-
-    def _setup_solver(self) -> None:
-        cfg = self._cfg
-        hc, hp = cfg.hc, cfg.hp
-        nv = hc + 2
-        self._nv = nv
-        self._P_dense = np.pad(self._P_dense[:nv, :nv], 0)
-        us = self._u10_scale
         has_q = math.isfinite(cfg.q_min_rad) or math.isfinite(cfg.q_max_rad)
         has_u = math.isfinite(cfg.u10_max_m)
         self._has_q, self._has_u = has_q, has_u
-        zc = np.zeros((hp, 1))
-        oc = np.ones((hp, 1))
-        blocks = [
-            np.hstack([np.tril(np.ones((hc, hc))), np.zeros((hc, 2))]),   # tau
-            np.eye(nv),                                                    # box
-        ]
-        soft_F = []
-        if has_q:
-            blocks += [np.hstack([self._Tq, -oc, zc]), np.hstack([self._Tq, oc, zc])]
-            soft_F += [self._Fq, self._Fq]
-        if has_u:
-            Tun = self._Tu / us
-            blocks += [np.hstack([Tun, zc, -oc]), np.hstack([Tun, zc, oc])]
-            soft_F += [self._Fu / us, self._Fu / us]
+        ns_slack = int(has_q) + int(has_u)
+        nv = hc + ns_slack
+        self._nv = nv
+        self._jq = hc if has_q else -1
+        self._ju = hc + int(has_q) if has_u else -1
+        # slack scaling sigma = kappa * theta: quadratic term in theta at most 1 (as the
+        # moves') and exact-penalty gradient l1 * kappa no larger than the cost gradient of a
+        # 1 rad reference error, so that no dual variable dwarfs the others (OSQP's adaptive
+        # rho stalls on a huge lone linear cost)
+        g0 = max(float(np.linalg.norm(grw)), 1e-12)
+        l1q, l2q = c * cfg.soft_q_l1, c * cfg.soft_q_l2          # normalized penalties
+        l1u, l2u = c * cfg.soft_u10_l1, c * cfg.soft_u10_l2
+        self._sq_scale = min(1.0 / math.sqrt(2.0 * l2q), g0 / l1q if l1q > 0 else math.inf)
+        self._su_scale = min(1.0 / math.sqrt(2.0 * l2u), g0 / l1u if l1u > 0 else math.inf)
+
+        zs = np.zeros((hc, ns_slack))
+        LM = L @ M
+        blocks = [np.hstack([LM, zs]), np.hstack([M, zs]),
+                  np.hstack([np.zeros((ns_slack, hc)), np.eye(ns_slack)])]
+        LM_mask = np.ones((hc, hc), bool) if cfg.qp_variables == "whitened" else LM != 0
+        masks = [np.hstack([LM_mask, zs.astype(bool)]),
+                 np.hstack([M_mask, zs.astype(bool)]), blocks[2] != 0]
+        soft_F, soft_lo, soft_hi = [], [], []
+        idx = np.arange(hp - 1, -1, -cfg.soft_stride)[::-1]    # constrained steps (last kept)
+        nr = idx.size
+        ninf, pinf = np.full(nr, -np.inf), np.full(nr, np.inf)
+        for present, j, T, F, scale, lo_lim, hi_lim in (
+            (has_q, self._jq, Tq, self._Fq, self._sq_scale, cfg.q_min_rad, cfg.q_max_rad),
+            (has_u, self._ju, Tu, self._Fu, self._su_scale, -cfg.u10_max_m, cfg.u10_max_m),
+        ):
+            if not present:
+                continue
+            TM = T[idx] @ M
+            Fm = F[idx].copy()
+            Fm[:, nx] += T[idx] @ m
+            for sign, lo_b, hi_b in ((-1.0, ninf, np.full(nr, hi_lim)),
+                                     (1.0, np.full(nr, lo_lim), pinf)):
+                blk = np.zeros((nr, nv))
+                blk[:, :hc] = TM
+                blk[:, j] = sign * scale
+                msk = np.zeros((nr, nv), bool)
+                msk[:, :hc] = True
+                msk[:, j] = True
+                blocks.append(blk)
+                masks.append(msk)
+                soft_F.append(Fm)
+                soft_lo.append(lo_b)
+                soft_hi.append(hi_b)
         A = np.vstack(blocks)
+        mask = np.vstack(masks)
+        E = 1.0 / np.maximum(np.linalg.norm(A, axis=1), 1e-300)
+        self._A = E[:, None] * A
+        self._A_mask = mask
         self._m = A.shape[0]
-        self._soft0 = 2 * hc + 2                # first soft row
-        self._Fsoft = (np.ascontiguousarray(np.vstack(soft_F)) if soft_F
-                       else np.zeros((0, self._ns)))
-        self._l = np.full(self._m, -OSQP_INFTY)
-        self._u = np.full(self._m, OSQP_INFTY)
-        self._lsoft = np.empty(self._m - self._soft0)
-        self._usoft = np.empty(self._m - self._soft0)
-        self._set_limit_constants()
+        self._soft0 = 2 * hc + ns_slack
+
+        # bounds of the tau and box rows, affine in tau_prev: l = l0 + kl tau_prev, u likewise
+        tmax, dmax = cfg.tau_max_nm, cfg.dtau_max_nm
+        a_tau = 1.0 + L @ m                    # tau rows: tau_j = (L M v)_j + a_tau_j tau_prev
+        e2 = E[: 2 * hc]
+        self._l0 = e2 * np.concatenate([np.full(hc, -tmax), np.full(hc, -dmax)])
+        self._u0 = e2 * np.concatenate([np.full(hc, tmax), np.full(hc, dmax)])
+        self._kb = -e2 * np.concatenate([a_tau, m])
+        self._E_box0, self._m0 = float(E[hc]), float(m[0])
+        self._lb = np.empty(2 * hc)
+        self._ub = np.empty(2 * hc)
+
+        def scaled(e, b):
+            out = e * np.where(np.isfinite(b), b, 0.0)
+            return np.where(np.isposinf(b), OSQP_INFTY, np.where(np.isneginf(b), -OSQP_INFTY, out))
+
+        self._l = np.zeros(self._m)
+        self._u = np.zeros(self._m)
+        self._l[2 * hc: self._soft0] = 0.0
+        self._u[2 * hc: self._soft0] = OSQP_INFTY
+        Es = E[self._soft0:]
+        if soft_F:
+            self._FsE = np.ascontiguousarray(Es[:, None] * np.vstack(soft_F))
+            self._lsE = scaled(Es, np.concatenate(soft_lo))
+            self._usE = scaled(Es, np.concatenate(soft_hi))
+        else:
+            self._FsE = np.zeros((0, self._ns))
+            self._lsE = self._usE = np.zeros(0)
         self._qv = np.zeros(nv)
-        self._qv[hc:] = self._q_slack
+        self._qv_head = self._qv[:hc]                 # contiguous view: np.dot writes into it
+        self._hc, self._hp = hc, hp
+        Pd = np.zeros((nv, nv))
+        Pd[:hc, :hc] = Pm
+        if has_q:
+            self._qv[self._jq] = l1q * self._sq_scale
+            Pd[self._jq, self._jq] = 2.0 * l2q * self._sq_scale ** 2
+        if has_u:
+            self._qv[self._ju] = l1u * self._su_scale
+            Pd[self._ju, self._ju] = 2.0 * l2u * self._su_scale ** 2
+        self._P_dense = Pd
+        self._tau_max = tmax
+        self._dtau_max = dmax
+
+    def _P_data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CSC data, row indices and column pointers of triu(P) on its fixed pattern."""
+        hc, nv = self._hc, self._nv
+        mask = np.zeros((nv, nv), bool)
+        mask[:hc, :hc] = np.triu(np.ones((hc, hc), bool))
+        mask[np.arange(hc, nv), np.arange(hc, nv)] = True
+        cols, rows = np.nonzero(mask.T)
+        indptr = np.searchsorted(cols, np.arange(nv + 1))
+        return self._P_dense[rows, cols], rows, indptr
+
+    def _A_data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CSC data, row indices and column pointers of ``A`` on its fixed pattern."""
+        cols, rows = np.nonzero(self._A_mask.T)               # column-major, rows sorted
+        indptr = np.searchsorted(cols, np.arange(self._nv + 1))
+        return self._A[rows, cols], rows, indptr
+
+    def _setup_solver(self) -> None:
+        cfg = self._cfg
+        data, rows, indptr = self._A_data()
+        A = sp.csc_matrix((data, rows, indptr), shape=(self._m, self._nv))
+        P = sp.csc_matrix(self._P_data(), shape=(self._nv, self._nv))
         settings = dict(
             verbose=False,
             eps_abs=cfg.eps_abs,
@@ -483,45 +618,22 @@ class MpcController:
             time_limit=cfg.time_limit_s if cfg.time_limit_s > 0 else _NO_TIME_LIMIT_S,
             check_termination=cfg.check_termination,
             rho=cfg.rho,
+            alpha=cfg.alpha,
+            scaling=cfg.osqp_scaling,
             adaptive_rho=cfg.adaptive_rho,
             polishing=cfg.polish,
             warm_starting=cfg.warm_start,
         )
         solver = osqp.OSQP()
-        solver.setup(self._P_csc(), self._qv.copy(), sp.csc_matrix(A), self._l.copy(),
-                     self._u.copy(), **settings)
+        solver.setup(P, self._qv.copy(), A, self._l.copy(), self._u.copy(), **settings)
         self._solver = solver
-        # The extension object behind the wrapper: per step it takes the same vectors as
+        # The extension object behind the wrapper takes the same vectors as
         # OSQP.update(q=, l=, u=) and solve(), without the wrapper's per-call bookkeeping
-        # (bound clipping, a namespace of ~20 info fields), which would dominate a 30 us step.
-        # Bounds are kept within +-OSQP_INFTY here, which is the wrapper's only transformation.
+        # (bound clipping, a namespace of ~20 info fields: ~15 us of a 20 us step). Bounds are
+        # kept within +-OSQP_INFTY here, which is the wrapper's only transformation.
         ext = getattr(solver, "_solver", None)
-        self._ext = ext if hasattr(ext, "update_data_vec") and hasattr(ext, "info") else None
-
-    def _set_limit_constants(self) -> None:
-        """Constant parts of the bounds (written into l/u once per limit change)."""
-        cfg = self._cfg
-        hc, hp = cfg.hc, cfg.hp
-        self._l[hc: 2 * hc] = -cfg.dtau_max_nm
-        self._u[hc: 2 * hc] = cfg.dtau_max_nm
-        self._l[2 * hc: 2 * hc + 2] = 0.0
-        self._u[2 * hc: 2 * hc + 2] = OSQP_INFTY
-        ls, us_ = [], []
-        inf = np.full(hp, OSQP_INFTY)
-        if self._has_q:
-            qmax = min(cfg.q_max_rad, OSQP_INFTY)
-            qmin = max(cfg.q_min_rad, -OSQP_INFTY)
-            ls += [-inf, np.full(hp, qmin)]
-            us_ += [np.full(hp, qmax), inf]
-        if self._has_u:
-            b = cfg.u10_max_m / self._u10_scale
-            ls += [-inf, np.full(hp, -b)]
-            us_ += [np.full(hp, b), inf]
-        if ls:
-            self._lsoft[:] = np.concatenate(ls)
-            self._usoft[:] = np.concatenate(us_)
-        self._tau_max = cfg.tau_max_nm
-        self._dtau_max = cfg.dtau_max_nm
+        ok = all(hasattr(ext, a) for a in ("update_data_vec", "solve", "info", "solution"))
+        self._ext = ext if ok else None
 
     # ------------------------------------------------------------------ run-time changes
     def update_weights(self, **weights: float) -> None:
@@ -535,17 +647,17 @@ class MpcController:
 
         Notes
         -----
-        The Hessian keeps its sparsity pattern, so OSQP's data is updated in place
-        (``update(Px=...)``) and the solver, with its warm start, stays alive.
+        ``P`` stays the identity; the whitened constraint matrix keeps its sparsity pattern,
+        so OSQP's data is updated in place (``update(Ax=...)``, one refactorization) and the
+        solver stays alive. The warm start is reset (the variables' meaning changed).
         """
         bad = [k for k in weights if k not in WEIGHT_FIELDS]
         if bad:
             raise ValueError(f"update_weights takes {WEIGHT_FIELDS}, got {bad}")
         self._cfg = replace(self._cfg, **weights)
-        self._build_cost()
-        Pd = self._P_dense
-        self._solver.update(Px=Pd[self._P_rows, self._P_cols])
-        self._qv[self._cfg.hc:] = self._q_slack
+        self._build_qp()
+        self._solver.update(Px=self._P_data()[0], Ax=self._A_data()[0])
+        self._solver.warm_start(x=np.zeros(self._nv), y=np.zeros(self._m))
 
     def update_limits(self, **limits: float) -> None:
         """Change constraint limits; effective from the next :meth:`step`.
@@ -557,22 +669,37 @@ class MpcController:
 
         Notes
         -----
-        Changing only finite values updates bound vectors (the solver stays alive). Making a
-        soft limit finite that was infinite, or the reverse, changes the constraint matrix:
-        the QP is set up anew (the warm start is lost, the plan and counters are kept).
+        Changing finite values touches only the bound vectors (the solver and its warm start
+        stay). Making a soft limit finite that was infinite, or the reverse, adds or removes
+        constraint rows and a slack: the QP is set up anew (warm start lost; plan and
+        counters kept).
         """
         bad = [k for k in limits if k not in LIMIT_FIELDS]
         if bad:
             raise ValueError(f"update_limits takes {LIMIT_FIELDS}, got {bad}")
-        new = replace(self._cfg, **limits)
-        has_q = math.isfinite(new.q_min_rad) or math.isfinite(new.q_max_rad)
-        has_u = math.isfinite(new.u10_max_m)
-        self._cfg = new
-        if has_q != self._has_q or has_u != self._has_u:
-            self._build_cost()
+        self._cfg = replace(self._cfg, **limits)
+        old = (self._has_q, self._has_u)
+        self._build_qp()
+        if (self._has_q, self._has_u) != old:
             self._setup_solver()
-        else:
-            self._set_limit_constants()
+
+    def update_solver_settings(self, **settings) -> None:
+        """Change OSQP settings that need no new setup; effective from the next :meth:`step`.
+
+        Parameters
+        ----------
+        **settings
+            Any of ``eps_abs, eps_rel, max_iter, time_limit_s, check_termination, alpha,
+            polish, warm_start`` (validated as in :class:`MpcConfig`).
+        """
+        bad = [k for k in settings if k not in SOLVER_FIELDS]
+        if bad:
+            raise ValueError(f"update_solver_settings takes {tuple(SOLVER_FIELDS)}, got {bad}")
+        self._cfg = replace(self._cfg, **settings)
+        osqp_settings = {SOLVER_FIELDS[k]: getattr(self._cfg, k) for k in settings}
+        if "time_limit" in osqp_settings and osqp_settings["time_limit"] <= 0:
+            osqp_settings["time_limit"] = _NO_TIME_LIMIT_S
+        self._solver.update_settings(**osqp_settings)
 
     # ------------------------------------------------------------------ step
     def step(self, x_hat, q_ref_rad, u_prev_nm: float | None = None) -> MpcResult:
@@ -583,7 +710,7 @@ class MpcController:
         x_hat : array_like, shape ``(nstates,)``
             State estimate :math:`\\hat x(k|k)` of ``sys``.
         q_ref_rad : float
-            Crank reference over the horizon [rad].
+            Crank reference, held over the horizon [rad].
         u_prev_nm : float, optional
             Torque applied in the previous period :math:`\\tau(k-1)` [N m]; default the torque
             this controller returned last.
@@ -608,92 +735,104 @@ class MpcController:
         plan. If ``|u_prev_nm|`` exceeds ``tau_max_nm`` by more than ``dtau_max_nm``, the first
         move may exceed ``dtau_max_nm``: the torque goes straight back to the nearest limit.
         """
+        nx = self._nx
         x = np.asarray(x_hat, dtype=float)
-        if x.shape != (self._nx,):
-            if x.size == self._nx and x.ndim == 2 and 1 in x.shape:
-                x = x.reshape(self._nx)
+        if x.shape != (nx,):
+            if x.size == nx and x.ndim == 2 and 1 in x.shape:
+                x = x.reshape(nx)
             else:
-                raise ValueError(f"x_hat must have shape ({self._nx},), got {x.shape}")
-        if np.ndim(q_ref_rad) != 0:
+                raise ValueError(f"x_hat must have shape ({nx},), got {x.shape}")
+        if type(q_ref_rad) is not float and np.ndim(q_ref_rad) != 0:
             raise ValueError(f"q_ref_rad must be a scalar, got shape {np.shape(q_ref_rad)}")
         r = float(q_ref_rad)
         if u_prev_nm is None:
             u_prev = self._u_last
         else:
-            if np.ndim(u_prev_nm) != 0:
+            if type(u_prev_nm) is not float and np.ndim(u_prev_nm) != 0:
                 raise ValueError(f"u_prev_nm must be a scalar, got shape {np.shape(u_prev_nm)}")
             u_prev = float(u_prev_nm)
         self.n_steps += 1
-        if not (math.isfinite(r) and math.isfinite(u_prev) and math.isfinite(float(x.sum()))):
+        if not (math.isfinite(r) and math.isfinite(u_prev) and math.isfinite(x.sum())):
             self.n_invalid_inputs += 1
             if not math.isfinite(u_prev):
                 u_prev = self._u_last
-            return self._fallback(u_prev, "invalid input", 0, 0.0)
+            return self._fallback(u_prev, "invalid input", 0, 0.0, False)
 
-        cfg = self._cfg
-        hc = cfg.hc
-        s = self._s
-        s[: self._nx] = x
-        s[self._nx] = u_prev
+        hc = self._hc
+        z = self._z
+        z[:nx] = x
+        z[nx] = u_prev
+        z[-1] = r
         qv, lo, up = self._qv, self._l, self._u
-        qv[:hc] = self._G @ s
-        qv[:hc] += self._g_r * r
+        np.dot(self._Gz, z, out=self._qv_head)
         tmax, dmax = self._tau_max, self._dtau_max
-        t_lo, t_hi = -tmax - u_prev, tmax - u_prev
-        lo[:hc] = t_lo
-        up[:hc] = t_hi
+        h2 = 2 * hc
+        lb, ub = self._lb, self._ub
+        np.multiply(self._kb, u_prev, out=lb)
+        np.add(lb, self._u0, out=ub)
+        np.add(lb, self._l0, out=lo[:h2])
+        up[:h2] = ub
         # first move: if tau_prev is further than dtau_max outside the limits, let it return
-        lo[hc] = min(-dmax, t_hi)
-        up[hc] = max(dmax, t_lo)
+        # straight to the nearest limit (the box row of dtau_0 widens)
+        lo[hc] = self._E_box0 * (min(-dmax, tmax - u_prev) - self._m0 * u_prev)
+        up[hc] = self._E_box0 * (max(dmax, -tmax - u_prev) - self._m0 * u_prev)
         k0 = self._soft0
         if k0 < self._m:
-            fs = self._Fsoft @ s
-            np.subtract(self._lsoft, fs, out=lo[k0:])
-            np.subtract(self._usoft, fs, out=up[k0:])
-            np.clip(lo[k0:], -OSQP_INFTY, None, out=lo[k0:])
-            np.clip(up[k0:], None, OSQP_INFTY, out=up[k0:])
+            fs = self._FsE @ z[: nx + 1]
+            np.subtract(self._lsE, fs, out=lo[k0:])      # -OSQP_INFTY - fs stays -1e30
+            np.subtract(self._usE, fs, out=up[k0:])
 
         t0 = time.perf_counter()
         ext = self._ext
         if ext is not None:
-            ext.update_data_vec(q=qv, l=lo, u=up)
+            err = ext.update_data_vec(q=qv, l=lo, u=up)
             ext.solve()
             info = ext.info
             status_val, status, iters = info.status_val, info.status, info.iter
             sol = ext.solution.x
         else:
+            err = 0
             self._solver.update(q=qv, l=lo, u=up)
             res = self._solver.solve(raise_error=False)
             status_val, status, iters = res.info.status_val, res.info.status, res.info.iter
             sol = res.x
         solve_time = time.perf_counter() - t0
 
-        if status_val not in _SOLVED or not math.isfinite(float(sol.sum())):
-            if not math.isfinite(float(sol.sum())):
+        finite = math.isfinite(sol.sum())
+        if err or status_val not in _SOLVED or not finite:
+            if err:
+                status = f"update rejected (OSQP error {err})"
+            if not finite:
                 self._solver.warm_start(x=np.zeros(self._nv), y=np.zeros(self._m))
-            return self._fallback(u_prev, status, iters, solve_time)
+            return self._fallback(u_prev, status, iters, solve_time, True)
 
-        du = sol[:hc]
-        tau = u_prev + du[0]
-        # solver tolerance may leave the limits violated by ~eps: clamp
-        if tau > tmax:
-            tau = tmax
-        elif tau < -tmax:
-            tau = -tmax
-        self._plan[:] = du
+        v = sol[:hc]
+        z[nx + 1: nx + 1 + hc] = v
+        du = self._M @ v
+        if self._m0:
+            du[0] -= u_prev
+        du.flags.writeable = False                    # shared by the result and the plan
+        # the solver's tolerance may leave a limit violated by ~eps: clamp to both
+        lo_t, hi_t = u_prev - dmax, u_prev + dmax
+        lo_t = -tmax if lo_t < -tmax else lo_t
+        hi_t = tmax if hi_t > tmax else hi_t
+        if lo_t > hi_t:                               # tau_prev far outside: nearest limit
+            lo_t, hi_t = -tmax, tmax
+        tau = u_prev + float(du[0])
+        tau = lo_t if tau < lo_t else (hi_t if tau > hi_t else tau)
+        self._plan = du
         self._plan_age = 0
         self.consecutive_failures = 0
         self._u_last = tau
-        y_pred = self._Fy @ s
-        y_pred += self._Ty @ du
-        sq = max(float(sol[hc]), 0.0)
-        su = max(float(sol[hc + 1]), 0.0)
-        return MpcResult(
-            tau, y_pred.reshape(cfg.hp, self._np), du.copy(), status, iters, solve_time, False,
-            max(sq, su), sq, su * self._u10_scale, False,
-        )
+        y_pred = self._Yz @ z[:-1]
+        sq = max(float(sol[self._jq]) * self._sq_scale, 0.0) if self._has_q else 0.0
+        su = max(float(sol[self._ju]) * self._su_scale, 0.0) if self._has_u else 0.0
+        smax = max(sq, su / self._cfg.u10_max_m) if self._has_u else sq
+        return MpcResult(tau, y_pred.reshape(self._hp, self._np), du, status, iters,
+                         solve_time, False, smax, sq, su, False)
 
-    def _fallback(self, u_prev: float, status: str, iters: int, solve_time: float) -> MpcResult:
+    def _fallback(self, u_prev: float, status: str, iters: int, solve_time: float,
+                  predict: bool) -> MpcResult:
         """Apply the next move of the last successful plan (or ramp to 0 after a safe stop)."""
         cfg = self._cfg
         self.n_fallbacks += 1
@@ -712,10 +851,10 @@ class MpcController:
             tau = u_prev + min(max(float(shifted[0]), -dmax), dmax)
         tau = min(max(tau, -tmax), tmax)
         self._u_last = tau
-        y_pred = np.full((cfg.hp, self._np), np.nan)
-        if status != "invalid input":
-            s = self._s
-            s[self._nx] = u_prev
+        if predict:
+            s = self._z[: self._ns]
             y_pred = (self._Fy @ s + self._Ty @ shifted).reshape(cfg.hp, self._np)
+        else:
+            y_pred = np.full((cfg.hp, self._np), np.nan)
         return MpcResult(tau, y_pred, shifted, status, iters, solve_time, True, math.nan,
                          math.nan, math.nan, safe_stop)

@@ -17,8 +17,9 @@ offset-free disturbance model in the manner of MATLAB's MPC Toolbox:
 ``disturbance="input"``
     integrated white noise added to each input, :math:`x_{k+1} = A x_k + B (u_k + d_{u,k})`,
     :math:`d_{u,k+1} = d_{u,k} + w_{u,k}`; states ``"d_<input name>"`` (``"d_tau"``). This is the
-    natural choice for the crank: it estimates a constant torque bias (friction, gain error
-    during a hold) and gives offset-free tracking of ``q``.
+    natural choice for the crank: it estimates a constant torque bias (friction, an offset in
+    the drive), which a controller using the estimate can then cancel to track ``q`` without
+    offset.
 
 The MPC predicts with :attr:`KalmanObserver.augmented` and starts its prediction from the
 estimate returned by :meth:`KalmanObserver.step`; the disturbance states are then part of its
@@ -34,8 +35,10 @@ command :math:`u_{k-1}` that was held over the previous period, predicts with it
     P = A P A^T - A P C^T (C P C^T + R)^{-1} C P A^T + Q
 
 (all matrices of the augmented model; :math:`P` is the steady a-priori covariance, the
-solution of the discrete algebraic Riccati equation). The estimation error obeys
-:math:`e(k|k) = (I - L C) A\, e(k-1|k-1)`.
+solution of the discrete algebraic Riccati equation, here solved for :math:`A/\alpha` with
+:math:`\alpha` = ``ObserverConfig.convergence_radius``, so that it is the covariance of a
+fading-memory filter and the true one only for :math:`\alpha = 1`). The estimation error
+obeys :math:`e(k|k) = (I - L C) A\, e(k-1|k-1)`, whose poles lie inside :math:`|z| < \alpha`.
 """
 from __future__ import annotations
 
@@ -51,47 +54,83 @@ DISTURBANCE_MODELS = ("none", "output", "input")
 
 # Output names of the plant (docs/design.md) and the config field holding each one's noise.
 _MEAS_NOISE_FIELD = {"q": "q_noise_std_rad", "u10_local": "u10_noise_std_m"}
-_OUTPUT_DIST_FIELD = {"q": "output_disturbance_std_q_rad", "u10_local": "output_disturbance_std_u10_m"}
+_OUTPUT_DIST_FIELD = {
+    "q": "output_disturbance_std_q_rad",
+    "u10_local": "output_disturbance_std_u10_m",
+}
 
 
 @dataclass(frozen=True)
 class ObserverConfig:
-    r"""Noise model of :class:`KalmanObserver` (all standard deviations per sample).
+    r"""Noise model and speed of :class:`KalmanObserver` (standard deviations per sample).
 
-    The covariances are those of the discrete model at the observer's own period ``dt_s``:
+    The covariances are those of the discrete model at the observer's own period ``dt_s``
+    (so they change meaning with ``dt_s``), with :math:`s` the ``state_noise_scale``:
 
     .. math::
-        Q = \operatorname{blkdiag}\bigl(\sigma_\tau^2 B B^T + \sigma_x^2 I,\;
-        \sigma_d^2 I\bigr), \qquad R = \operatorname{diag}(\sigma_q^2, \sigma_{u10}^2)
+        Q = \operatorname{blkdiag}\Bigl(\sigma_\tau^2 \bigl(B B^T
+            + s^2 \operatorname{diag}(B B^T)\bigr),\; \sigma_d^2 I\Bigr), \qquad
+        R = \operatorname{diag}(\sigma_q^2, \sigma_{u10}^2)
 
-    They are tuning knobs as much as physics. The defaults aim at a *fast* observer at 1 kHz
-    on this plant (rigid double integrator in ``q`` with reflected inertia about
-    0.026 kg m^2, elastic modes near 39 Hz and 59 Hz with damping ratio about 0.003): the
-    measurement noise is the size of a real encoder's and strain gauge's resolution
-    (1e-5 rad, 1e-6 m), and the torque noise, 0.2 N m, puts the rigid-body observer poles
-    near :math:`\sqrt{\sigma_\tau / (J \sigma_q)} \approx 900` rad/s (about 140 Hz), well above
-    the elastic modes and below the 500 Hz Nyquist frequency, so that an estimate started at
-    -1.3 times the true state converges within a few milliseconds (paper, Section 4.2). A
-    small diagonal state noise keeps every mode in the Kalman gain, also those the torque
-    hardly excites, which would otherwise converge only with the structure's own damping.
+    and the gain is the Kalman gain of the model with :math:`A/\alpha`
+    (``convergence_radius``), which places every pole of the estimation error dynamics inside
+    :math:`|z| < \alpha` (Anderson and Moore, "Optimal Filtering", exponential data weighting).
+
+    Why these defaults (fast observer at 1 kHz on this plant: rigid double integrator in
+    ``q``, reflected inertia about 0.026 kg m^2, elastic modes near 39 Hz and 59 Hz with
+    damping ratio about 0.003, further modes up to several kHz):
+
+    - The measurement noise is that of a real encoder and strain gauge (1e-5 rad, about one
+      count of a 19-bit encoder; 1e-6 m). With the torque noise at 0.2 N m the filter is
+      already in the "accurate sensors" regime: making the sensors better or the torque noise
+      larger hardly changes the gain, so these two set the noise scale, not the speed.
+    - Torque noise alone is rank one: the filter then believes the elastic modes move only in
+      the pattern the torque excites. With two sensors for 24 elastic states, the 59 Hz mode
+      (weakly seen at the follower mid-span) and the 168 Hz one then converge with a pole at
+      about 0.986 per step (70 ms). ``state_noise_scale = 1`` gives every state independent
+      noise of the size the torque gives it; that alone leaves the same slow poles.
+    - What sets the speed is ``convergence_radius``. With 0.8 the slowest error pole is 0.79
+      per step (4 ms time constant) and, on the linearized plant at q0 = 0, an estimate
+      started at -1.3 times a vibrating state brings the errors of q, u10 within 10 % of
+      their amplitude at once and those of u2, u12 and the velocities within 13 to 18 ms
+      (26 states seen through 2 outputs need at least 13 samples to reconstruct; smaller
+      radii gain little: 0.5 gives 10 to 14 ms). The price is noise: the
+      velocity estimates' noise from the sensors grows about 3-fold over the standard
+      Kalman filter's (``convergence_radius = 1``).
+    - The disturbance noise is small next to the torque and sensor noise, so that the
+      disturbance states take up steady offsets rather than vibration; with
+      ``convergence_radius < 1`` they still converge within that radius.
     """
 
     torque_noise_std_nm: float = field(
         default=0.2,
         metadata={
             "doc": "process noise on the torque input, entering through B (model error, "
-            "torque ripple)",
+            "torque ripple); must be > 0",
             "unit": "N m",
+            "min": 1e-15,
+        },
+    )
+    state_noise_scale: float = field(
+        default=1.0,
+        metadata={
+            "doc": "independent noise on every plant state, as a multiple of the standard "
+            "deviation the torque noise gives that state: Q += (scale * torque_noise_std)^2 * "
+            "diag(B B^T); 0 keeps the torque noise alone (rank one)",
+            "unit": "1",
             "min": 0.0,
         },
     )
-    state_noise_std: float = field(
-        default=1e-6,
+    convergence_radius: float = field(
+        default=0.8,
         metadata={
-            "doc": "diagonal process noise added to every plant state, in that state's own SI "
-            "unit per sample (m, rad, m/s, rad/s)",
-            "unit": "state unit",
-            "min": 0.0,
+            "doc": "prescribed degree of stability alpha: the gain is the Kalman gain of the "
+            "model with A/alpha (exponential data weighting, a fading-memory filter), so every "
+            "pole of the estimation error dynamics lies inside |z| < alpha; 1 gives the "
+            "standard Kalman filter",
+            "unit": "1",
+            "min": 0.05,
+            "max": 1.0,
         },
     )
     q_noise_std_rad: float = field(
@@ -149,14 +188,22 @@ class ObserverConfig:
                 raise ValueError(f"ObserverConfig.{f.name} must be a real number, got {value!r}")
             if not math.isfinite(value):
                 raise ValueError(f"ObserverConfig.{f.name} must be finite, got {value!r}")
-            lo = f.metadata.get("min")
+            lo, hi = f.metadata.get("min"), f.metadata.get("max")
             if lo is not None and value < lo:
                 raise ValueError(f"ObserverConfig.{f.name} must be >= {lo}, got {value!r}")
+            if hi is not None and value > hi:
+                raise ValueError(f"ObserverConfig.{f.name} must be <= {hi}, got {value!r}")
         if self.disturbance not in DISTURBANCE_MODELS:
             raise ValueError(
                 f"ObserverConfig.disturbance must be one of {DISTURBANCE_MODELS}, "
                 f"got {self.disturbance!r}"
             )
+
+
+def _finite(v: np.ndarray) -> bool:
+    # One reduction instead of np.isfinite(...).all(): about 5 times faster on short vectors.
+    # A sum that overflows counts as non-finite too, which is the safe side here.
+    return math.isfinite(float(np.add.reduce(v)))
 
 
 def _unobservable_at_one(A: np.ndarray, C: np.ndarray) -> bool:
@@ -166,6 +213,110 @@ def _unobservable_at_one(A: np.ndarray, C: np.ndarray) -> bool:
     s = np.linalg.svd(M, compute_uv=False)
     tol = max(M.shape) * np.finfo(float).eps * max(s[0], 1.0) * 1e3
     return bool(s[-1] <= tol)
+
+
+def _riccati_residual(A, C, Q, R, P) -> float:
+    S = C @ P @ C.T + R
+    res = A @ P @ A.T - A @ P @ C.T @ np.linalg.solve(S, C @ P @ A.T) + Q - P
+    return float(np.linalg.norm(res) / max(np.linalg.norm(P), np.linalg.norm(Q), 1e-300))
+
+
+def _doubling(A, C, Q, R, max_iter=60):
+    """Structured doubling algorithm for the filter DARE (no inverse of A needed)."""
+    n = A.shape[0]
+    I = np.eye(n)
+    Ak, Gk, Hk = A.T.copy(), C.T @ np.linalg.solve(R, C), Q.copy()
+    for _ in range(max_iter):
+        W = I + Gk @ Hk
+        WA, WG = np.linalg.solve(W, Ak), np.linalg.solve(W, Gk)
+        H_new = Hk + Ak.T @ Hk @ WA
+        Gk = Gk + Ak @ WG @ Ak.T
+        Ak = Ak @ WA
+        H_new, Gk = 0.5 * (H_new + H_new.T), 0.5 * (Gk + Gk.T)
+        if not np.all(np.isfinite(H_new)):
+            break
+        done = np.linalg.norm(H_new - Hk) <= 1e-13 * np.linalg.norm(H_new)
+        Hk = H_new
+        if done:
+            break
+    return Hk
+
+
+def solve_filter_riccati(A, C, Q, R, tol=1e-6) -> tuple[np.ndarray, str]:
+    r"""Steady a-priori covariance of the Kalman filter: the solution of the DARE.
+
+    .. math::
+        P = A P A^T - A P C^T (C P C^T + R)^{-1} C P A^T + Q
+
+    The plant's discrete model is badly scaled (states in m and rad next to velocities,
+    elastic modes up to several kHz that a 1 ms ZOH turns into eigenvalues near 1e-8, so
+    ``cond(A)`` is about 1e18). The problem is therefore first scaled, :math:`x = T z` with
+    :math:`T = \operatorname{diag}(\sqrt{Q_{ii}})` and the outputs by :math:`R^{-1/2}`, and
+    solved with :func:`scipy.linalg.solve_discrete_are`; if that fails or its relative
+    residual exceeds ``tol``, a structured doubling iteration (which needs no inverse of
+    :math:`A`) is used instead.
+
+    Parameters
+    ----------
+    A : ndarray, shape ``(n, n)``
+    C : ndarray, shape ``(p, n)``
+    Q : ndarray, shape ``(n, n)``, symmetric positive semi-definite
+    R : ndarray, shape ``(p, p)``, diagonal positive definite
+    tol : float
+        Largest accepted relative residual of the scaled equation (Frobenius norm, relative
+        to the larger of the solution's and :math:`Q`'s).
+
+    Returns
+    -------
+    P : ndarray, shape ``(n, n)``
+    method : str
+        ``"scipy"`` or ``"doubling"``.
+
+    Raises
+    ------
+    ValueError
+        If neither method gives a finite solution with a residual below ``tol``.
+    """
+    d = np.sqrt(np.clip(np.diag(Q), 0.0, None))
+    t = np.where(d > 0.0, d, 1.0)
+    r = np.sqrt(np.diag(R))
+    As = A * (t[None, :] / t[:, None])
+    Cs = C * t[None, :] / r[:, None]
+    Qs = Q / np.outer(t, t)
+    unscale = np.outer(t, t)
+    residuals = []
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        for method in ("scipy", "doubling"):
+            result = _try_riccati(method, As, Cs, Qs, tol, residuals)
+            if result is not None:
+                return result * unscale, method
+    raise ValueError(
+        "no solution of the Kalman filter Riccati equation within relative residual "
+        f"{tol:.0e} ({'; '.join(residuals)}); the model may not be detectable with this noise "
+        "setting"
+    )
+
+
+def _try_riccati(method, As, Cs, Qs, tol, residuals):
+    """One solver on the scaled problem (unit R); the solution or None (reason appended)."""
+    eye = np.eye(Cs.shape[0])
+    try:
+        if method == "scipy":
+            Ps = scipy.linalg.solve_discrete_are(As.T, Cs.T, Qs, eye)
+        else:
+            Ps = _doubling(As, Cs, Qs, eye)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        residuals.append(f"{method}: {exc}")
+        return None
+    Ps = 0.5 * (Ps + Ps.T)
+    if not np.all(np.isfinite(Ps)):
+        residuals.append(f"{method}: not finite")
+        return None
+    res = _riccati_residual(As, Cs, Qs, eye, Ps)
+    if not res <= tol:
+        residuals.append(f"{method}: relative residual {res:.2e}")
+        return None
+    return Ps
 
 
 class KalmanObserver:
@@ -187,7 +338,12 @@ class KalmanObserver:
     gain : ndarray, shape ``(nstates, noutputs)``
         Kalman gain :math:`L` of the current-estimator form.
     P : ndarray, shape ``(nstates, nstates)``
-        Steady a-priori error covariance (DARE solution).
+        Steady a-priori error covariance (DARE solution for :math:`A/\\alpha`).
+    spectral_radius : float
+        Largest pole magnitude of the error dynamics :math:`(I - L C) A`, below
+        ``convergence_radius``.
+    riccati_method : str
+        ``"scipy"`` or ``"doubling"`` (see :func:`solve_filter_riccati`).
     Q, R : ndarray
         Process ``(nstates, nstates)`` and measurement ``(noutputs, noutputs)`` covariances.
     last_innovation : ndarray, shape ``(noutputs,)``
@@ -226,17 +382,14 @@ class KalmanObserver:
         A, C = self.augmented.A, self.augmented.C
         n_plant, n = sys.nstates, self.augmented.nstates
         Q = np.zeros((n, n))
-        Q[:n_plant, :n_plant] = config.torque_noise_std_nm**2 * (sys.B @ sys.B.T)
-        Q[:n_plant, :n_plant] += config.state_noise_std**2 * np.eye(n_plant)
+        BBt = sys.B @ sys.B.T
+        Q[:n_plant, :n_plant] = config.torque_noise_std_nm**2 * (
+            BBt + config.state_noise_scale**2 * np.diag(np.diag(BBt))
+        )
         Q[n_plant:, n_plant:] = np.diag(q_dist**2)
         R = np.diag([getattr(config, _MEAS_NOISE_FIELD[name]) ** 2 for name in sys.output_names])
-        try:
-            P = scipy.linalg.solve_discrete_are(A.T, C.T, Q, R)
-        except (np.linalg.LinAlgError, ValueError) as exc:
-            raise ValueError(
-                f"no stabilizing Kalman gain for this model and noise setting "
-                f"(disturbance={config.disturbance!r}): {exc}"
-            ) from exc
+        alpha = config.convergence_radius
+        P, self.riccati_method = solve_filter_riccati(A / alpha, C, Q, R)
         P = 0.5 * (P + P.T)
         L = np.linalg.solve(C @ P @ C.T + R, C @ P).T
         if not np.all(np.isfinite(L)):
@@ -250,6 +403,9 @@ class KalmanObserver:
         for arr in (Q, R, P, L):
             arr.setflags(write=False)
         self.Q, self.R, self.P, self.gain = Q, R, P, L
+        aug = self.augmented
+        self._A, self._B, self._C, self._D, self._L = aug.A, aug.B, aug.C, aug.D, L
+        self._m, self._p = aug.ninputs, aug.noutputs
         self.spectral_radius = rho
         self.reset()
 
@@ -337,16 +493,11 @@ class KalmanObserver:
         self.n_predict_only = 0
 
     def _input(self, u_prev) -> np.ndarray:
-        m = self.augmented.ninputs
+        m = self._m
         u = np.asarray(u_prev, dtype=float).reshape(-1) if np.ndim(u_prev) <= 1 else None
         if u is None or u.shape[0] != m:
             raise ValueError(f"u_prev must be a scalar or shape ({m},), got {np.shape(u_prev)}")
         return u
-
-    def _predict(self, u: np.ndarray) -> np.ndarray:
-        if self._prior_pending:
-            return self._x.copy()
-        return self.augmented.A @ self._x + self.augmented.B @ u
 
     def step(self, y, u_prev) -> np.ndarray:
         """One period: predict with ``u_prev``, correct with ``y``; return :math:`\\hat x(k|k)`.
@@ -373,17 +524,14 @@ class KalmanObserver:
         ValueError
             If ``y`` or ``u_prev`` has the wrong size.
         """
-        p = self.augmented.noutputs
         y = np.asarray(y, dtype=float)
-        if y.shape != (p,):
-            raise ValueError(f"y must have shape ({p},), got {y.shape}")
+        if y.shape != (self._p,):
+            raise ValueError(f"y must have shape ({self._p},), got {y.shape}")
         u = self._input(u_prev)
-        u_ok = bool(np.all(np.isfinite(u)))
+        u_ok = _finite(u)
         if not u_ok:
             u = np.zeros_like(u)
-        if not (u_ok and np.all(np.isfinite(y))):
-            return self._advance(u, None)
-        return self._advance(u, y)
+        return self._advance(u, y if u_ok and _finite(y) else None)
 
     def step_predict_only(self, u_prev) -> np.ndarray:
         """One period without a measurement (stale or lost): :math:`\\hat x(k|k-1)`.
@@ -399,19 +547,22 @@ class KalmanObserver:
             The predicted estimate (a copy); counted in ``n_predict_only``.
         """
         u = self._input(u_prev)
-        if not np.all(np.isfinite(u)):
+        if not _finite(u):
             u = np.zeros_like(u)
         return self._advance(u, None)
 
     def _advance(self, u: np.ndarray, y: np.ndarray | None) -> np.ndarray:
         with np.errstate(over="ignore", invalid="ignore"):
-            prior = self._predict(u)
+            if self._prior_pending:
+                prior = self._x.copy()
+            else:
+                prior = self._A @ self._x + self._B @ u
+            prior_ok = _finite(prior)
             x_new = None
-            if y is not None and np.all(np.isfinite(prior)):
-                aug = self.augmented
-                innovation = y - aug.C @ prior - aug.D @ u
-                x_new = prior + self.gain @ innovation
-                if not np.all(np.isfinite(x_new)):
+            if y is not None and prior_ok:
+                innovation = y - self._C @ prior - self._D @ u
+                x_new = prior + self._L @ innovation
+                if not _finite(x_new):
                     x_new = None
         self._prior_pending = False
         if x_new is not None:
@@ -419,9 +570,9 @@ class KalmanObserver:
             self.last_innovation = innovation
             self.last_step_predict_only = False
         else:
-            if np.all(np.isfinite(prior)):
+            if prior_ok:
                 self._x = prior
-            self.last_innovation = np.full(self.augmented.noutputs, np.nan)
+            self.last_innovation = np.full(self._p, np.nan)
             self.last_step_predict_only = True
             self.n_predict_only += 1
         return self._x.copy()

@@ -44,23 +44,25 @@ DERIVATIVE_MODES = ("measurement", "error")
 class PidConfig:
     """Gains, filter, clamp and anti-windup of :class:`PidController`.
 
-    The default gains place the three closed-loop poles of the rigid crank (reflected inertia
-    :math:`J \\approx 0.026` kg m^2, spec/model.md) at :math:`-\\omega` with
-    :math:`\\omega = 20` rad/s: :math:`k_d = 3 J\\omega`, :math:`k_p = 3 J\\omega^2`,
-    :math:`k_i = J\\omega^3`. They are a starting point; the benchmark tunes the PID to the MPC's
-    rise time as the paper did (Section 9).
+    The default gains were chosen on the plant's model linearized at q0 = 0, scenario S0
+    (step 0.5 rad, 1 kHz): there they give a stable loop with about 39 % overshoot, a 10-90 %
+    rise of about 125 ms and peak torque about 1.6 N m, the paper's qualitative picture of
+    Section 9. The derivative gain is small because the flexible modes bound it: a larger
+    ``kd`` (0.2 N m s/rad and up) destabilizes the 124 Hz mode through the phase lag of the
+    filter and the sample-and-hold, or the 500 Hz Nyquist band without a filter. The
+    benchmark re-tunes the PID to the MPC's rise time as the paper did.
     """
 
     kp: float = field(
-        default=31.2,
+        default=3.0,
         metadata={"doc": "proportional gain", "unit": "N m/rad", "min": 0.0},
     )
     ki: float = field(
-        default=208.0,
+        default=1.0,
         metadata={"doc": "integral gain", "unit": "N m/(rad s)", "min": 0.0},
     )
     kd: float = field(
-        default=1.56,
+        default=0.18,
         metadata={"doc": "derivative gain", "unit": "N m s/rad", "min": 0.0},
     )
     tf_s: float = field(
@@ -97,10 +99,10 @@ class PidConfig:
         },
     )
     kb_per_s: float = field(
-        default=11.5,
+        default=2.4,
         metadata={
             "doc": "back-calculation gain (used by 'back_calculation' only); default about "
-            "1/sqrt(Ti Td) = 1/sqrt(0.15 s * 0.05 s) for the default gains",
+            "1/sqrt(Ti Td) = 1/sqrt(3 s * 0.06 s) for the default gains",
             "unit": "1/s",
             "min": 0.0,
         },

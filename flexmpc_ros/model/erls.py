@@ -43,6 +43,8 @@ from flexmpc_ros.params import PlantParams
 CRANK, COUPLER, FOLLOWER = 0, 1, 2
 LINK_NAMES = ("crank", "coupler", "follower")
 _FIXED = -1
+#: With ``erls_zeroed='B_y'``: smallest admissible |cos q| (the crank within ~75 deg of +-X).
+COS_BY_MIN = 0.26
 
 
 @dataclass(frozen=True)
@@ -63,9 +65,12 @@ class _Element:
 class Mesh:
     """DOF layout for a mesh of ``n1 / n2 / n3`` elements on crank / coupler / follower.
 
-    The first 12 elastic coordinates are the spec's ``u1..u12`` for any mesh; extra nodes of a
-    finer mesh append ``x, y, rotation`` triples (``u13...``) crank first, then coupler, then
-    follower. The full vector has one more entry at the end: the crank rotation at A, held at 0.
+    Coordinates are named as the spec's ``u1..u12`` for any mesh, ``uA`` for the crank rotation
+    at the hub A; extra nodes of a finer mesh append ``x, y, rotation`` triples (``u13...``),
+    crank first, then coupler, then follower. One of them is held at zero to define the ERLS
+    (``PlantParams.erls_zeroed``): ``uA`` (the spec's choice) or ``u2`` (B's Y, the default,
+    see docs/model.md). The full vector lists the free coordinates in that order, then the
+    zeroed one.
     """
 
     def __init__(self, p: PlantParams):
@@ -89,12 +94,31 @@ class Mesh:
         coupler_int = [new_node(f"coupler node {k}") for k in range(1, n2)]
         half = n3 // 2
         follower_int = {k: new_node(f"follower node {k}") for k in range(1, n3) if k != half}
+        rot_a = nxt
+        labels.append("crank rotation at A (hub)")
+        names = [f"u{i + 1}" for i in range(nxt)] + ["uA"]
+        # the zeroed coordinate goes last in the full vector; the others keep their order
+        zeroed = {"A_rotation": rot_a, "B_y": 1}[p.erls_zeroed]
+        order = [i for i in range(nxt + 1) if i != zeroed] + [zeroed]
+        where = {canon: full for full, canon in enumerate(order)}
         self.n_elastic = nxt
-        rot_a = nxt  # the zeroed crank rotation at A: last entry of the full vector
         self.n_full = nxt + 1
-        self.labels = tuple(labels)
-        self.names = tuple(f"u{i + 1}" for i in range(self.n_elastic))
+        self.zeroed_name = names[zeroed]
+        self.labels = tuple(labels[i] for i in order[:-1])
+        self.names = tuple(names[i] for i in order[:-1])
         self.index = {name: i for i, name in enumerate(self.names)}
+
+        def remap(t):
+            return tuple(where[i] if i != _FIXED else _FIXED for i in t)
+
+        crank_int = [remap(t) for t in crank_int]
+        coupler_int = [remap(t) for t in coupler_int]
+        follower_int = {k: remap(t) for k, t in follower_int.items()}
+        B_c, C_c, M_c = remap((0, 1, 2)), remap((4, 5, 6)), remap((8, 9, 10))
+        B_cp = remap((0, 1, 3))
+        C_f = remap((4, 5, 7))
+        A_c = (_FIXED, _FIXED, where[rot_a])
+        D_f = (_FIXED, _FIXED, where[11])
 
         nodes: list[_Node] = []
         elements: list[_Element] = []
@@ -109,10 +133,10 @@ class Mesh:
                 if pt[0] != _FIXED:
                     nodes.append(_Node(link, k / n, pt[0], pt[1]))
 
-        chain(CRANK, p.L1, n1, (_FIXED, _FIXED, rot_a), (0, 1, 2), crank_int)
-        chain(COUPLER, p.L2, n2, (0, 1, 3), (4, 5, 6), coupler_int)
-        fol_interior = [follower_int[k] if k != half else (8, 9, 10) for k in range(1, n3)]
-        chain(FOLLOWER, p.L3, n3, (_FIXED, _FIXED, 11), (4, 5, 7), fol_interior)
+        chain(CRANK, p.L1, n1, A_c, B_c, crank_int)
+        chain(COUPLER, p.L2, n2, B_cp, C_c, coupler_int)
+        fol_interior = [follower_int[k] if k != half else M_c for k in range(1, n3)]
+        chain(FOLLOWER, p.L3, n3, D_f, C_f, fol_interior)
         # shared joints appear on two links; keep each translation once (B, C on the crank and
         # coupler resp. the coupler: their positions agree by loop closure)
         seen: set[int] = set()
@@ -204,13 +228,26 @@ class ErlsModel:
         self._node_rows = [(nd.link, nd.s, nd.x, nd.y) for nd in mesh.nodes]
         self._rot_rows = np.array(sorted(mesh.rotations))
         self._rot_link = np.array([mesh.rotations[r] for r in self._rot_rows])
+        self._zero_by = p.erls_zeroed == "B_y"
+        #: index in z = [u, q] of the hub rotation uA, or None when uA is the zeroed coordinate
+        self.i_uA = mesh.index.get("uA")
         self.i_u9 = mesh.index["u9"]
         self.i_u10 = mesh.index["u10"]
         self.i_q = n  # q within z = [u, q]
 
     # ------------------------------------------------------------------ kinematics
     def angles(self, q: float) -> LinkAngles:
-        """Link angles and their q-derivatives (``DeadPointError`` near dead points)."""
+        """Link angles and their q-derivatives (``DeadPointError`` near dead points).
+
+        With ``erls_zeroed='B_y'`` the ERLS is also singular where the crank is vertical (B's Y
+        no longer fixes q); |cos q| below ``COS_BY_MIN`` is refused as well.
+        """
+        if self._zero_by and math.isfinite(q) and abs(math.cos(q)) < COS_BY_MIN:
+            raise DeadPointError(
+                f"q = {q:.6f} rad: with erls_zeroed='B_y' the ERLS coordinate is singular where "
+                f"the crank is vertical (|cos q| = {abs(math.cos(q)):.3f} < {COS_BY_MIN}); use "
+                f"erls_zeroed='A_rotation' for motions beyond about 75 deg"
+            )
         return link_angles(q, *self._lengths)
 
     def sensitivities(self, ang: LinkAngles) -> tuple[np.ndarray, np.ndarray]:
@@ -306,7 +343,7 @@ class ErlsModel:
         n1 = self.n_elastic + 1
         return np.concatenate([acc, x[:n1]])
 
-    def frozen_coefficients(self, x_m: np.ndarray, acc_m: np.ndarray, cfg: Configuration):
+    def frozen_coefficients(self, x_m: np.ndarray, cfg: Configuration):
         r"""Second-order system tangent to the ERLS equations at the point ``x_m``.
 
         With ``z = [u, q]`` the equations are replaced, over a short interval around ``x_m``, by
@@ -314,15 +351,14 @@ class ErlsModel:
         .. math:: M_b \ddot z + D_b \dot z + K_b z + c = \tau e_q
 
         where every configuration-dependent matrix is frozen at ``q_m`` and the velocity
-        products (``q'^2``, ``q' u'``, ``q'^2 u``, ``q'' u``) are replaced by their tangents at
-        ``(q'_m, u'_m, u_m, q''_m)``; ``acc_m = [u''_m, q''_m]`` is the predicted acceleration.
+        products (``q'^2``, ``q' u'``, ``q'^2 u``) are replaced by their tangents at
+        ``(q'_m, u'_m, u_m)``; in ``q'' G1 u`` the displacement is frozen at ``u_m``.
 
         Returns ``(Mb, Db, Kb, c)``; shapes ``(ndof, ndof)`` x3 and ``(ndof,)``.
         """
         p = self.params
         n = self.n_elastic
         du, dq, u, _ = self.split(x_m)
-        ddq = acc_m[n]
         M, K, G1, G2, S, S2 = cfg.M, cfg.K, cfg.G1, cfg.G2, cfg.S, cfg.S2
         uf = np.append(u, 0.0)
         duf = np.append(du, 0.0)
@@ -331,11 +367,11 @@ class ErlsModel:
         G1u = G1 @ uf
         G1du = G1 @ duf
         G2u = G2 @ uf
-        # inertia = M S q'' + M u'' + G1 u_m q'' + h_v q' + Hdu u' + Hu u + c_full
+        # inertia ~ M S q'' + M u'' + G1 u_m q'' + h_v q' + Hdu u' + Hu u + c_full
         h_v = 2.0 * dq * MS2 + 2.0 * G1du + 2.0 * dq * G2u
         Hdu = 2.0 * dq * G1
-        Hu = dq * dq * G2 + ddq * G1
-        c_full = -dq * dq * MS2 - 2.0 * dq * G1du - 2.0 * dq * dq * G2u - ddq * G1u
+        Hu = dq * dq * G2
+        c_full = -dq * dq * MS2 - 2.0 * dq * G1du - 2.0 * dq * dq * G2u
         D_rows = Hdu + p.alpha * M        # u' part, shared by both row kinds
         Mb = np.empty((n + 1, n + 1))
         Db = np.empty((n + 1, n + 1))
@@ -371,9 +407,16 @@ class ErlsModel:
             return c * u9 + s * u10
         raise ValueError(f"name must be 'u9' or 'u10', got {name!r}")
 
+    def hub_angle(self, x: np.ndarray) -> float:
+        """Crank angle at the motor, what the encoder reads: ``q + uA`` [rad]."""
+        q = x[-1]
+        if self.i_uA is not None:
+            q = q + x[self.ndof + self.i_uA]
+        return float(q)
+
     def outputs(self, x: np.ndarray) -> np.ndarray:
-        """``[q, u10_local]``, shape ``(2,)``."""
-        return np.array([x[-1], self.u_local(x, "u10")])
+        """Measured outputs ``[q_encoder, u10_local]``, shape ``(2,)``."""
+        return np.array([self.hub_angle(x), self.u_local(x, "u10")])
 
     def kinetic_energy(self, x: np.ndarray, cfg: Configuration | None = None) -> float:
         r"""Kinetic energy :math:`\tfrac12 v^T M v + \tfrac12 J_m \dot q^2`, ``v = S q' + u_f'``."""
@@ -421,6 +464,8 @@ class ErlsModel:
         C = np.zeros((2, self.nstates))
         off = self.ndof
         C[0, off + self.i_q] = 1.0
+        if self.i_uA is not None:
+            C[0, off + self.i_uA] = 1.0
         C[1, off + self.i_u9] = -math.sin(th3)
         C[1, off + self.i_u10] = math.cos(th3)
         return C

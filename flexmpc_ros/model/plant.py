@@ -1,0 +1,153 @@
+"""The plant emulator: the nonlinear ERLS model with its actuator and sensors.
+
+One :meth:`PlantEmulator.step` is one control period: the commanded torque is saturated,
+scaled by the gain error, given its noise, clamped again to the actuator limit and held while
+the model is integrated over ``dt_s``. The emulator never integrates a non-finite torque or
+state and never applies more than ``tau_max_nm``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flexmpc_ros.model.erls import ErlsModel
+from flexmpc_ros.model.integrator import FrozenTangentIntegrator
+from flexmpc_ros.model.kinematics import DeadPointError
+from flexmpc_ros.params import ActuatorSensorConfig, PlantParams
+
+
+class PlantFault(RuntimeError):
+    """The emulated mechanism left its valid range (dead point, non-finite state)."""
+
+
+class PlantEmulator:
+    """Nonlinear plant with actuator and sensors, stepped one control period at a time.
+
+    Parameters
+    ----------
+    params : PlantParams
+        The *true* plant (perturbed parameters go here; the controller never sees them).
+    actuator : ActuatorSensorConfig
+        Torque limit, gain error, torque and sensor noise, seed.
+    q0_rad : float
+        Initial crank angle (at rest, undeformed).
+    n_sub : int
+        Pade sub-steps per period of the integrator (see :mod:`flexmpc_ros.model.integrator`).
+
+    Attributes
+    ----------
+    x : ndarray, shape ``(nstates,)``
+        True state ``[u', q', u, q]`` (for analysis only; controllers use :meth:`measure`).
+    t_s : float
+        Simulated time [s].
+    last_tau_applied_nm : float
+    n_invalid_commands : int
+        Non-finite commands seen (each replaced by zero torque).
+    """
+
+    output_names = ("q", "u10_local")
+
+    def __init__(
+        self,
+        params: PlantParams | None = None,
+        actuator: ActuatorSensorConfig | None = None,
+        q0_rad: float = 0.0,
+        n_sub: int = 1,
+    ):
+        self.params = params or PlantParams()
+        self.actuator = actuator or ActuatorSensorConfig()
+        self.model = ErlsModel(self.params)
+        self.integrator = FrozenTangentIntegrator(self.model, n_frozen=1, n_sub=n_sub)
+        self.nstates = self.model.nstates
+        self.q0_rad = float(q0_rad)
+        self.reset()
+
+    def reset(self, x0: np.ndarray | None = None, q0_rad: float | None = None) -> None:
+        """Back to rest at ``q0_rad`` (or to the state ``x0``), time zero, noise re-seeded."""
+        if x0 is None:
+            q0 = self.q0_rad if q0_rad is None else float(q0_rad)
+            x0 = np.zeros(self.nstates)
+            x0[-1] = q0
+        x0 = np.array(x0, dtype=float)
+        if x0.shape != (self.nstates,):
+            raise ValueError(f"x0 must have shape ({self.nstates},), got {x0.shape}")
+        if not np.all(np.isfinite(x0)):
+            raise ValueError("x0 has non-finite entries")
+        try:
+            self.model.angles(x0[-1])
+        except DeadPointError as exc:
+            raise ValueError(f"invalid initial crank angle: {exc}") from exc
+        self.x = x0
+        self.t_s = 0.0
+        self.integrator.reset()
+        seeds = np.random.SeedSequence(self.actuator.seed).spawn(2)
+        self._rng_torque = np.random.default_rng(seeds[0])
+        self._rng_sensor = np.random.default_rng(seeds[1])
+        self.last_tau_applied_nm = 0.0
+        self.n_invalid_commands = 0
+        self.n_saturated = 0
+        self._y = self._noisy(self.model.outputs(self.x))
+
+    def _noisy(self, y: np.ndarray) -> np.ndarray:
+        a = self.actuator
+        noise = self._rng_sensor.standard_normal(2)
+        return y + noise * np.array([a.noise_q_std_rad, a.noise_u10_std_m])
+
+    def applied_torque(self, tau_cmd_nm: float) -> float:
+        """The torque the actuator applies for a command (advances the torque-noise stream)."""
+        a = self.actuator
+        if not math.isfinite(tau_cmd_nm):
+            self.n_invalid_commands += 1
+            tau_cmd_nm = 0.0
+        lim = a.tau_max_nm
+        tau = min(max(tau_cmd_nm, -lim), lim)
+        tau = a.torque_gain * tau
+        if a.torque_noise_std_nm > 0:
+            tau += a.torque_noise_std_nm * self._rng_torque.standard_normal()
+        clamped = min(max(tau, -lim), lim)
+        if clamped != tau or abs(tau_cmd_nm) > lim:
+            self.n_saturated += 1
+        return clamped
+
+    def measure(self) -> np.ndarray:
+        """Measured ``[q, u10_local]`` at the current time (with sensor noise), shape ``(2,)``."""
+        return self._y.copy()
+
+    def true_outputs(self) -> np.ndarray:
+        """Noise-free ``[q, u10_local]`` at the current time."""
+        return self.model.outputs(self.x)
+
+    def step(self, tau_cmd_nm: float, dt_s: float) -> np.ndarray:
+        """Apply ``tau_cmd_nm`` for ``dt_s`` seconds; return the new measurement.
+
+        Raises
+        ------
+        ValueError
+            If ``dt_s`` is not a positive finite number.
+        PlantFault
+            If the mechanism reaches a dead point or the state becomes non-finite; the state
+            is left at its last valid value.
+        """
+        if not (math.isfinite(dt_s) and dt_s > 0):
+            raise ValueError(f"dt_s must be a positive number, got {dt_s!r}")
+        tau = self.applied_torque(float(tau_cmd_nm))
+        try:
+            x_new = self.integrator.step(self.x, tau, dt_s)
+            self.model.angles(x_new[-1])
+        except (DeadPointError, FloatingPointError, np.linalg.LinAlgError) as exc:
+            raise PlantFault(f"plant left its valid range at t = {self.t_s:.4f} s: {exc}") from exc
+        self.x = x_new
+        self.t_s += dt_s
+        self.last_tau_applied_nm = tau
+        self._y = self._noisy(self.model.outputs(self.x))
+        return self.measure()
+
+    def plant_state_names(self) -> tuple[str, ...]:
+        """Names of the generalized coordinates: ``q`` then the elastic ones."""
+        return ("q",) + self.model.mesh.names
+
+    def positions_velocities(self) -> tuple[np.ndarray, np.ndarray]:
+        """``[q, u...]`` and ``[q', u'...]`` of the true state."""
+        du, dq, u, q = self.model.split(self.x)
+        return np.concatenate([[q], u]), np.concatenate([[dq], du])

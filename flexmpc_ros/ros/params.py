@@ -1,0 +1,264 @@
+"""ROS parameters declared from the configuration dataclasses, validated by building them.
+
+Every tunable of the math layer lives once, as a field of a frozen dataclass with
+``metadata={"doc", "unit", "min", "max"}`` (spec/style.md, item 5). :class:`ConfigParameters`
+declares one ROS parameter per field (``<prefix><field>``) with
+
+- the field's type (bool, int, float, str; a float field accepts no integer value, as usual in
+  ROS 2 -- write ``5.0``),
+- a description ``doc [unit]``,
+- an ``IntegerRange`` / ``FloatingPointRange`` from ``min``/``max``,
+- ``read_only`` for the fields that cannot change while the node runs (a horizon, a period,
+  the plant's physics),
+
+builds the dataclass once from the values given at start (a ``ValueError`` there is a start
+failure: the node says why and exits nonzero), and validates every later change by building
+the dataclass anew in the on-set-parameters callback: a ``ValueError`` (or the node's extra
+cross-check) refuses the change with its message as the reason. An accepted change is applied
+after the set completes (post-set callback marks it pending; the node takes it at its next
+step with :meth:`ConfigParameters.take_update`), so a step never sees half a change.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    ParameterType,
+    SetParametersResult,
+)
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+_INT64_MAX = 2**63 - 1
+_DOUBLE_MAX = sys.float_info.max
+
+
+def _kind(value) -> str:
+    if isinstance(value, bool):
+        return "bool"
+    if isinstance(value, int):
+        return "int"
+    if isinstance(value, float):
+        return "float"
+    if isinstance(value, str):
+        return "str"
+    raise TypeError(f"unsupported config field type {type(value).__name__}")
+
+
+_ROS_TYPE = {
+    "bool": ParameterType.PARAMETER_BOOL,
+    "int": ParameterType.PARAMETER_INTEGER,
+    "float": ParameterType.PARAMETER_DOUBLE,
+    "str": ParameterType.PARAMETER_STRING,
+}
+
+
+def field_kinds(cls) -> dict[str, str]:
+    """``{field: "bool" | "int" | "float" | "str"}`` of a config dataclass (from its defaults)."""
+    defaults = cls()
+    return {f.name: _kind(getattr(defaults, f.name)) for f in dataclasses.fields(cls)}
+
+
+def describe(f: dataclasses.Field, kind: str, read_only: bool, name: str) -> ParameterDescriptor:
+    """The ParameterDescriptor of one config field (description, type, range, read-only)."""
+    md = f.metadata or {}
+    doc = md.get("doc", "")
+    unit = md.get("unit", "")
+    text = f"{doc} [{unit}]" if unit else doc
+    if read_only:
+        text += " (read-only at run time)"
+    desc = ParameterDescriptor(
+        name=name, type=_ROS_TYPE[kind], description=text, read_only=read_only
+    )
+    lo, hi = md.get("min"), md.get("max")
+    if kind == "int" and (lo is not None or hi is not None):
+        lo_i = -_INT64_MAX - 1 if lo is None else int(math.ceil(lo))
+        hi_i = _INT64_MAX if hi is None or math.isinf(hi) else int(math.floor(hi))
+        desc.integer_range = [IntegerRange(from_value=lo_i, to_value=hi_i, step=1)]
+    elif kind == "float" and (lo is not None or hi is not None):
+        lo_f = -_DOUBLE_MAX if lo is None or math.isinf(lo) else float(lo)
+        hi_f = _DOUBLE_MAX if hi is None or math.isinf(hi) else float(hi)
+        # a range excludes +-inf; fields whose bound is infinite take any value
+        if not (lo is not None and math.isinf(lo)) and not (hi is not None and math.isinf(hi)):
+            desc.floating_point_range = [
+                FloatingPointRange(from_value=lo_f, to_value=hi_f, step=0.0)
+            ]
+    if md.get("min_exclusive"):
+        desc.additional_constraints = f"> {lo}"
+    return desc
+
+
+class ConfigParameters:
+    """Declare a config dataclass as ROS parameters and keep it in step with them.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    cls : type
+        Frozen dataclass whose fields carry ``metadata`` (doc, unit, min, max).
+    prefix : str
+        Parameter name prefix, e.g. ``"mpc."`` (``""`` for none).
+    defaults : instance of ``cls``, optional
+        Default values (the class defaults if None).
+    read_only : iterable of str or True
+        Fields that cannot change at run time (True: all of them).
+    check : callable, optional
+        ``check(config)`` raising ``ValueError`` for a combination the dataclass itself accepts
+        but this node cannot use (e.g. a period that does not match the loop).
+
+    Attributes
+    ----------
+    config : instance of ``cls``
+        The configuration in force.
+
+    Raises
+    ------
+    ValueError
+        If the values given at start do not build a valid configuration (message names the
+        parameter prefix and the dataclass's reason).
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        cls,
+        prefix: str = "",
+        defaults=None,
+        read_only: Iterable[str] | bool = (),
+        check: Callable[[Any], None] | None = None,
+    ):
+        self._node = node
+        self._cls = cls
+        self._prefix = prefix
+        self._check = check
+        base = cls() if defaults is None else defaults
+        self._fields = {f.name: f for f in dataclasses.fields(cls)}
+        ro_all = read_only is True
+        ro = set(self._fields) if ro_all else set(read_only or ())
+        unknown = ro - set(self._fields)
+        if unknown:
+            raise ValueError(f"read_only names unknown fields of {cls.__name__}: {sorted(unknown)}")
+        self.read_only = frozenset(ro)
+        self._kinds: dict[str, str] = {}
+        self._names: dict[str, str] = {}  # parameter name -> field name
+        for name, f in self._fields.items():
+            value = getattr(base, name)
+            kind = _kind(value)
+            self._kinds[name] = kind
+            pname = prefix + name
+            self._names[pname] = name
+            node.declare_parameter(pname, value, describe(f, kind, name in ro, pname))
+        values = {name: node.get_parameter(prefix + name).value for name in self._fields}
+        try:
+            self.config = self._build(values)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"parameters {prefix}*: {exc}") from None
+        self._values = values
+        self._candidate: dict | None = None
+        self._pending = None
+        node.add_on_set_parameters_callback(self._on_set)
+        node.add_post_set_parameters_callback(self._post_set)
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return tuple(self._names)
+
+    def _build(self, values: dict):
+        cfg = self._cls(**values)
+        if self._check is not None:
+            self._check(cfg)
+        return cfg
+
+    def _on_set(self, params: list[Parameter]) -> SetParametersResult:
+        mine = [p for p in params if p.name in self._names]
+        if not mine:
+            return SetParametersResult(successful=True)
+        values = dict(self._values)
+        for p in mine:
+            values[self._names[p.name]] = p.value
+        try:
+            cfg = self._build(values)
+        except (ValueError, TypeError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self._candidate = (values, cfg)
+        return SetParametersResult(successful=True)
+
+    def _post_set(self, params: list[Parameter]) -> None:
+        if not any(p.name in self._names for p in params) or self._candidate is None:
+            return
+        values, cfg = self._candidate
+        self._candidate = None
+        self._values = values
+        self._pending = cfg
+
+    def take_update(self):
+        """The accepted new configuration if one is pending (then it is in force), else None."""
+        cfg = self._pending
+        if cfg is not None:
+            self._pending = None
+            old = self.config
+            self.config = cfg
+            changed = [n for n in self._fields if getattr(old, n) != getattr(cfg, n)]
+            self._node.get_logger().info(
+                f"{self._prefix or 'parameters'}: applied change of {', '.join(changed) or 'nothing'}"
+            )
+        return cfg
+
+
+def format_parameter_value(kind: str, text: str) -> str:
+    """A ``--ros-args -p name:=value`` value of the given kind from user text.
+
+    Float fields get a decimal point (``5`` -> ``5.0``) so that ROS parses them as double;
+    booleans are normalized to ``true``/``false``.
+
+    Raises
+    ------
+    ValueError
+        If ``text`` is not a value of that kind.
+    """
+    t = text.strip()
+    if kind == "bool":
+        low = t.lower()
+        if low in ("true", "1", "yes", "on"):
+            return "true"
+        if low in ("false", "0", "no", "off"):
+            return "false"
+        raise ValueError(f"expected true/false, got {text!r}")
+    if kind == "int":
+        try:
+            return str(int(t))
+        except ValueError:
+            raise ValueError(f"expected an integer, got {text!r}") from None
+    if kind == "float":
+        try:
+            v = float(t)
+        except ValueError:
+            raise ValueError(f"expected a number, got {text!r}") from None
+        if math.isnan(v):
+            return ".nan"
+        if math.isinf(v):
+            return ".inf" if v > 0 else "-.inf"
+        return repr(v)
+    if kind == "str":
+        return t
+    raise ValueError(f"unknown parameter kind {kind!r}")
+
+
+def ros_value_text(value) -> str:
+    """A Python value as ``-p name:=value`` text that ROS reads back as the same value/type."""
+    kind = _kind(value)
+    if kind == "bool":
+        return "true" if value else "false"
+    if kind == "float":
+        return format_parameter_value("float", repr(value))
+    if kind == "str":
+        # quoted so that ROS keeps it a string even if it looks like a number or bool
+        return "'" + value.replace("'", "''") + "'"
+    return str(value)

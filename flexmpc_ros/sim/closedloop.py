@@ -1,0 +1,334 @@
+r"""The in-process closed loop: plant, observer and controller stepped as in the block diagram.
+
+The same objects run inside the ROS 2 nodes (:func:`build_blocks`). One control period k
+(length ``Ts = ticks_per_control * plant_dt_s``)::
+
+    y_k      = plant.measure()                      # [q, u10_local] at t_k
+    xhat     = observer.step(y_k, u_{k-1})          # MPC only
+    u_k      = mpc.step(xhat, r).tau_nm  or  pid.step(r, y_k[0], Ts)
+    plant.step(u_k, plant_dt_s)  x ticks_per_control   (zero-order hold)
+
+The plant is always integrated in 1 ms periods (so a 100 Hz controller holds its torque over ten
+plant periods) and its true state is logged every plant period.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import numpy as np
+
+from flexmpc_ros.control.mpc import MpcConfig, MpcController
+from flexmpc_ros.control.observer import KalmanObserver, ObserverConfig
+from flexmpc_ros.control.pid import PidConfig, PidController
+from flexmpc_ros.model.erls import ErlsModel
+from flexmpc_ros.model.plant import PlantEmulator
+from flexmpc_ros.params import ActuatorSensorConfig, PlantParams, PERTURBABLE
+from flexmpc_ros.sim.metrics import compute_metrics
+
+CONTROLLERS = ("mpc", "pid", "none")
+#: Plant integration period [s]; controllers run at a multiple of it.
+PLANT_DT_S = 1e-3
+
+
+def default_mpc_config(dt_s: float = 1e-3) -> MpcConfig:
+    """The MPC tuning used for scenario S0 (see docs/results.md for how it was chosen)."""
+    return MpcConfig()
+
+
+def default_observer_config(dt_s: float = 1e-3) -> ObserverConfig:
+    """Observer tuning for scenario S0."""
+    return ObserverConfig()
+
+
+def default_pid_config() -> PidConfig:
+    """PID tuned, as in the paper, to move the crank about as fast as the MPC."""
+    return PidConfig()
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One closed-loop experiment; defaults are the benchmark's scenario S0."""
+
+    controller: str = "mpc"
+    step_rad: float = 0.5
+    duration_s: float = 4.0
+    control_dt_s: float = 1e-3
+    q0_rad: float = 0.0
+    perturb: tuple[tuple[str, float], ...] = ()
+    torque_noise_std_nm: float = 0.0
+    noise_q_std_rad: float = 0.0
+    noise_u10_std_m: float = 0.0
+    tau_max_nm: float = 5.0
+    seed: int = 0
+    model: PlantParams = field(default_factory=PlantParams)
+    mpc: MpcConfig | None = None
+    observer: ObserverConfig | None = None
+    pid: PidConfig | None = None
+    observer_x0_scale: float | None = None
+
+    def __post_init__(self):
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        ticks = self.control_dt_s / PLANT_DT_S
+        if not (self.control_dt_s > 0 and abs(ticks - round(ticks)) < 1e-9 and round(ticks) >= 1):
+            raise ValueError(
+                f"control_dt_s must be a positive multiple of {PLANT_DT_S} s, got {self.control_dt_s}"
+            )
+        if not (self.duration_s > 0):
+            raise ValueError(f"duration_s must be positive, got {self.duration_s}")
+        for name, factor in self.perturb:
+            if name not in PERTURBABLE + ("torque_gain",):
+                raise ValueError(
+                    f"cannot perturb {name!r}; choose from {PERTURBABLE + ('torque_gain',)}"
+                )
+            if not factor > 0:
+                raise ValueError(f"perturbation factor for {name} must be positive, got {factor}")
+
+    @property
+    def ticks_per_control(self) -> int:
+        return int(round(self.control_dt_s / PLANT_DT_S))
+
+    @property
+    def n_plant_steps(self) -> int:
+        return int(round(self.duration_s / PLANT_DT_S))
+
+    @property
+    def q_ref_rad(self) -> float:
+        return self.q0_rad + self.step_rad
+
+    def plant_params(self) -> PlantParams:
+        """The true plant: the nominal model with the perturbations applied."""
+        factors = {k: v for k, v in self.perturb if k != "torque_gain"}
+        return self.model.scaled(**factors) if factors else self.model
+
+    def actuator(self) -> ActuatorSensorConfig:
+        gain = dict(self.perturb).get("torque_gain", 1.0)
+        return ActuatorSensorConfig(
+            tau_max_nm=self.tau_max_nm, torque_gain=gain,
+            torque_noise_std_nm=self.torque_noise_std_nm, noise_q_std_rad=self.noise_q_std_rad,
+            noise_u10_std_m=self.noise_u10_std_m, seed=self.seed,
+        )
+
+    def mpc_config(self) -> MpcConfig:
+        cfg = self.mpc or default_mpc_config(self.control_dt_s)
+        if cfg.tau_max_nm > self.tau_max_nm:
+            cfg = replace(cfg, tau_max_nm=self.tau_max_nm)
+        return cfg
+
+    def observer_config(self) -> ObserverConfig:
+        return self.observer or default_observer_config(self.control_dt_s)
+
+    def pid_config(self) -> PidConfig:
+        cfg = self.pid or default_pid_config()
+        lim = self.tau_max_nm
+        if cfg.u_max_nm > lim or cfg.u_min_nm < -lim:
+            cfg = replace(cfg, u_min_nm=max(cfg.u_min_nm, -lim), u_max_nm=min(cfg.u_max_nm, lim))
+        return cfg
+
+    def describe(self) -> dict:
+        """Flat, JSON-friendly description (recorded as the run's metadata)."""
+        d = {
+            "controller": self.controller,
+            "step_rad": self.step_rad,
+            "q0_rad": self.q0_rad,
+            "duration_s": self.duration_s,
+            "dt_s": self.control_dt_s,
+            "fc_hz": round(1.0 / self.control_dt_s, 6),
+            "t_step_s": 0.0,
+            "perturb": dict(self.perturb),
+            "torque_noise_std_nm": self.torque_noise_std_nm,
+            "seed": self.seed,
+            "tau_max_nm": self.tau_max_nm,
+        }
+        if self.controller == "mpc":
+            m = self.mpc_config()
+            d.update(hp=m.hp, hc=m.hc, mpc=asdict(m), observer=asdict(self.observer_config()))
+        elif self.controller == "pid":
+            d.update(pid=asdict(self.pid_config()))
+        return d
+
+
+@dataclass
+class Blocks:
+    """The objects of one closed loop (shared by the in-process loop and the ROS nodes)."""
+
+    scenario: Scenario
+    plant: PlantEmulator
+    model_sys: object | None = None      # the controller's discrete LinearSystem
+    observer: KalmanObserver | None = None
+    mpc: MpcController | None = None
+    pid: PidController | None = None
+
+
+def controller_model(scenario: Scenario):
+    """The nominal model the controller knows: linearized at q0, ZOH at the control period."""
+    return ErlsModel(scenario.model).linearize(scenario.q0_rad).discretize(scenario.control_dt_s)
+
+
+def build_blocks(scenario: Scenario, with_plant: bool = True) -> Blocks:
+    """Create plant, observer and controller for ``scenario``."""
+    plant = PlantEmulator(scenario.plant_params(), scenario.actuator(), scenario.q0_rad) \
+        if with_plant else None
+    blocks = Blocks(scenario, plant)
+    if scenario.controller == "mpc":
+        sys = controller_model(scenario)
+        obs = KalmanObserver(sys, scenario.observer_config())
+        x0 = np.zeros(obs.augmented.nstates)
+        x0[sys.state_index("q")] = scenario.q0_rad
+        obs.reset(x0)
+        blocks.model_sys = sys
+        blocks.observer = obs
+        blocks.mpc = MpcController(obs.augmented, scenario.mpc_config())
+    elif scenario.controller == "pid":
+        blocks.pid = PidController(scenario.pid_config())
+    return blocks
+
+
+@dataclass
+class SimResult:
+    """Logged signals of one run (every plant period unless noted) and its metrics."""
+
+    scenario: Scenario
+    t_s: np.ndarray            # (N+1,) plant time
+    q_rad: np.ndarray          # true crank angle at the motor (encoder, noise free)
+    u10_local_m: np.ndarray    # true follower mid-span transverse deflection
+    tau_nm: np.ndarray         # (N+1,) torque applied over [t_k, t_k+1) (last entry repeats)
+    x: np.ndarray              # (N+1, nstates) true state
+    t_ctrl_s: np.ndarray       # (K,) control instants
+    y_meas: np.ndarray         # (K, 2) measurements the controller saw
+    tau_cmd_nm: np.ndarray     # (K,) commands
+    x_hat: np.ndarray | None   # (K, n_aug) observer estimates (MPC)
+    qp_status: list = field(default_factory=list)
+    qp_iterations: np.ndarray | None = None
+    qp_solve_time_s: np.ndarray | None = None
+    n_fallbacks: int = 0
+    fault: str | None = None
+    metrics: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        out = dict(self.metrics)
+        out.update(self.scenario.describe())
+        out.pop("mpc", None)
+        out.pop("observer", None)
+        out.pop("pid", None)
+        if self.qp_iterations is not None and len(self.qp_iterations):
+            out["qp_iterations_median"] = float(np.median(self.qp_iterations))
+            out["qp_solve_time_median_us"] = float(np.median(self.qp_solve_time_s) * 1e6)
+            out["qp_fallbacks"] = int(self.n_fallbacks)
+        out["fault"] = self.fault
+        return out
+
+
+class ControlLoop:
+    """One controller period at a time, for the in-process loop and the ROS nodes alike."""
+
+    def __init__(self, blocks: Blocks):
+        self.blocks = blocks
+        self.u_prev = 0.0
+        self.last_mpc = None
+
+    def command(self, y: np.ndarray, q_ref: float) -> float:
+        """The torque answering measurement ``y`` (updates the observer)."""
+        b = self.blocks
+        sc = b.scenario
+        if sc.controller == "mpc":
+            xh = b.observer.step(y, self.u_prev)
+            res = b.mpc.step(xh, q_ref)
+            self.last_mpc = res
+            u = res.tau_nm
+        elif sc.controller == "pid":
+            u = b.pid.step(q_ref, float(y[0]), sc.control_dt_s)
+        else:
+            u = 0.0
+        self.u_prev = u
+        return u
+
+
+def simulate(scenario: Scenario, recorder=None) -> SimResult:
+    """Run ``scenario`` in process; optionally write every topic to ``recorder``.
+
+    ``recorder`` is a :class:`flexmpc_ros.sim.record.SimRecorder` (or anything with its
+    ``control``/``plant`` methods).
+    """
+    from flexmpc_ros.model.plant import PlantFault
+
+    blocks = build_blocks(scenario)
+    plant = blocks.plant
+    loop = ControlLoop(blocks)
+    N = scenario.n_plant_steps
+    kc = scenario.ticks_per_control
+    K = (N + kc - 1) // kc
+    q_ref = scenario.q_ref_rad
+    xs = np.full((N + 1, plant.nstates), np.nan)
+    taus = np.zeros(N + 1)
+    xs[0] = plant.x
+    t_ctrl = np.zeros(K)
+    y_meas = np.zeros((K, 2))
+    cmds = np.zeros(K)
+    xh = np.zeros((K, blocks.observer.augmented.nstates)) if blocks.observer else None
+    its = np.zeros(K, dtype=int) if blocks.mpc else None
+    solve_t = np.zeros(K) if blocks.mpc else None
+    status = []
+    fault = None
+    u = 0.0
+    if recorder is not None:
+        recorder.start(scenario, blocks)
+    n_done = N
+    for i in range(N):
+        if i % kc == 0:
+            k = i // kc
+            y = plant.measure()
+            u = loop.command(y, q_ref)
+            t_ctrl[k] = plant.t_s
+            y_meas[k] = y
+            cmds[k] = u
+            if blocks.observer is not None:
+                xh[k] = blocks.observer.x_hat
+                res = loop.last_mpc
+                its[k] = res.iterations
+                solve_t[k] = res.solve_time_s
+                status.append(res.status)
+            if recorder is not None:
+                recorder.control(plant.t_s, y, u, blocks, loop.last_mpc)
+        try:
+            plant.step(u, PLANT_DT_S)
+        except PlantFault as exc:
+            fault = str(exc)
+            n_done = i
+            break
+        taus[i] = plant.last_tau_applied_nm
+        xs[i + 1] = plant.x
+        if recorder is not None:
+            recorder.plant(plant.t_s - PLANT_DT_S, plant, taus[i], i)
+    taus[n_done] = taus[n_done - 1] if n_done > 0 else 0.0
+    t = np.arange(N + 1) * PLANT_DT_S
+    model = plant.model
+    valid = np.all(np.isfinite(xs), axis=1)
+    q = np.full(N + 1, np.nan)
+    u10 = np.full(N + 1, np.nan)
+    for j in np.flatnonzero(valid):
+        q[j], u10[j] = model.outputs(xs[j])
+    result = SimResult(
+        scenario, t, q, u10, taus, xs, t_ctrl, y_meas, cmds, xh, status, its, solve_t,
+        blocks.mpc.n_fallbacks if blocks.mpc else 0, fault,
+    )
+    result.metrics = compute_metrics(t, q, u10, taus, q_ref, 0.0)
+    if fault is not None:
+        result.metrics["stable"] = False
+    if recorder is not None:
+        recorder.finish(result)
+    return result
+
+
+def scenario_from_dict(d: dict) -> Scenario:
+    """Inverse of the fields of :meth:`Scenario.describe` for the plain ones (tests, replay)."""
+    names = {f.name for f in fields(Scenario)}
+    kw = {k: v for k, v in d.items() if k in names and k not in ("mpc", "observer", "pid", "model")}
+    if "perturb" in kw and isinstance(kw["perturb"], dict):
+        kw["perturb"] = tuple(sorted(kw["perturb"].items()))
+    return Scenario(**kw)
+
+
+def to_json(obj) -> str:
+    return json.dumps(obj, sort_keys=True, default=float)

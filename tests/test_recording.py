@@ -1,0 +1,578 @@
+"""Recordings: message definitions, CDR bytes against rclpy, MCAP layout, round trips, crashes."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import NonSeekingReader, make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from flexmpc_ros.recording import cdr
+from flexmpc_ros.recording import messages as M
+from flexmpc_ros.recording import topics as T
+from flexmpc_ros.recording.bag import RUN_METADATA_NAME, BagWriter
+from flexmpc_ros.recording.msgdefs import (
+    SEPARATOR,
+    find_share_dir,
+    message_definition,
+    msg_dependencies,
+    type_hash,
+)
+from flexmpc_ros.recording.qos import qos_from_yaml, qos_to_yaml
+from flexmpc_ros.recording.reader import RecordingError, iter_raw_messages, read_run
+
+TOL = {
+    "float_exact": 0.0,  # CDR round trips are bit exact
+    "kill_wait_s": 20.0,  # how long to wait for the writer subprocess to report
+}
+
+TYPES = (T.JOINT_STATE, T.DIAGNOSTIC_ARRAY, T.CLOCK_TYPE)
+
+
+# ---------------------------------------------------------------------------------------------
+# message definitions
+# ---------------------------------------------------------------------------------------------
+def _msg_file(pkg: str, name: str) -> str:
+    return (find_share_dir(pkg) / "msg" / f"{name}.msg").read_text()
+
+
+def test_joint_state_definition_is_rosbag2_concatenation():
+    # closed form: top-level text, then Header, then Header's dependency Time (depth first)
+    expected = (
+        _msg_file("sensor_msgs", "JointState")
+        + "\n" + "=" * 80 + "\nMSG: std_msgs/Header\n"
+        + _msg_file("std_msgs", "Header")
+        + "\n" + "=" * 80 + "\nMSG: builtin_interfaces/Time\n"
+        + _msg_file("builtin_interfaces", "Time")
+    )
+    assert message_definition(T.JOINT_STATE) == expected
+    assert SEPARATOR == "=" * 80
+
+
+def test_diagnostic_array_dependencies_sorted_and_each_once():
+    text = message_definition(T.DIAGNOSTIC_ARRAY)
+    msg_lines = [ln for ln in text.splitlines() if ln.startswith("MSG: ")]
+    # std::set order of the top-level dependencies, each followed by its own (depth first)
+    assert msg_lines == [
+        "MSG: diagnostic_msgs/DiagnosticStatus",
+        "MSG: diagnostic_msgs/KeyValue",
+        "MSG: std_msgs/Header",
+        "MSG: builtin_interfaces/Time",
+    ]
+    assert text.count("=" * 80 + "\nMSG: ") == 4
+    # a package-less field type takes the package of the message that uses it
+    assert msg_dependencies("Foo a\n# Bar b\nbar_msgs/Baz[] c\nfloat64 d\n", "pkg") == [
+        "bar_msgs/Baz",
+        "pkg/Foo",
+    ]
+
+
+def test_definitions_parse_with_mcap_ros2_and_type_hashes():
+    from mcap_ros2._dynamic import generate_dynamic
+
+    for ty in TYPES:
+        decoders = generate_dynamic(ty, message_definition(ty))
+        assert ty in decoders
+        h = type_hash(ty)
+        assert h.startswith("RIHS01_") and len(h) == len("RIHS01_") + 64
+    # the hash is the one rosidl wrote for the type itself (not a dependency's)
+    js = json.loads((find_share_dir("sensor_msgs") / "msg" / "JointState.json").read_text())
+    own = [e for e in js["type_hashes"] if e["type_name"] == T.JOINT_STATE]
+    assert type_hash("sensor_msgs/JointState") == own[0]["hash_string"]
+
+
+def test_bad_type_names_are_refused():
+    with pytest.raises(ValueError, match="ROS type name"):
+        message_definition("JointState")
+    with pytest.raises(FileNotFoundError):
+        message_definition("sensor_msgs/msg/NoSuchType")
+    with pytest.raises(FileNotFoundError, match="looked in"):
+        find_share_dir("no_such_pkg_flexmpc")
+
+
+# ---------------------------------------------------------------------------------------------
+# CDR bytes against rclpy
+# ---------------------------------------------------------------------------------------------
+def _padding_mask(ty: str, msg: dict, monkeypatch) -> np.ndarray:
+    """Positions of alignment padding, found with mcap_ros2's writer padding with 0xAA."""
+    from mcap_ros2 import _cdr
+
+    enc = cdr.dynamic_encoder(ty)
+    zero = enc(msg)
+    orig = _cdr.CdrWriter._align
+
+    def align_aa(self, size):
+        pad = (size - (self.offset - 4) % size) % size
+        if pad:
+            self.output.write(b"\xaa" * pad)
+            self.offset += pad
+
+    monkeypatch.setattr(_cdr.CdrWriter, "_align", align_aa)
+    marked = enc(msg)
+    monkeypatch.setattr(_cdr.CdrWriter, "_align", orig)
+    assert len(zero) == len(marked)
+    return np.frombuffer(zero, np.uint8) != np.frombuffer(marked, np.uint8)
+
+
+def _listify(msg):
+    if isinstance(msg, dict):
+        return {k: _listify(v) for k, v in msg.items()}
+    if isinstance(msg, list):
+        return [_listify(v) for v in msg]
+    if isinstance(msg, np.ndarray):
+        return msg.tolist()
+    return msg
+
+
+def _rclpy_joint_state(d: dict):
+    from sensor_msgs.msg import JointState
+
+    m = JointState()
+    m.header.stamp.sec = d["header"]["stamp"]["sec"]
+    m.header.stamp.nanosec = d["header"]["stamp"]["nanosec"]
+    m.header.frame_id = d["header"]["frame_id"]
+    m.name = list(d["name"])
+    m.position = list(map(float, d["position"]))
+    m.velocity = list(map(float, d["velocity"]))
+    m.effort = list(map(float, d["effort"]))
+    return m
+
+
+def _rclpy_diagnostics(d: dict):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    m = DiagnosticArray()
+    m.header.stamp.sec = d["header"]["stamp"]["sec"]
+    m.header.stamp.nanosec = d["header"]["stamp"]["nanosec"]
+    for s in d["status"]:
+        m.status.append(
+            DiagnosticStatus(
+                level=bytes([s["level"]]), name=s["name"], message=s["message"],
+                hardware_id=s["hardware_id"],
+                values=[KeyValue(key=kv["key"], value=kv["value"]) for kv in s["values"]],
+            )
+        )
+    return m
+
+
+def _rclpy_clock(d: dict):
+    from rosgraph_msgs.msg import Clock
+
+    m = Clock()
+    m.clock.sec = d["clock"]["sec"]
+    m.clock.nanosec = d["clock"]["nanosec"]
+    return m
+
+
+CASES = [
+    (T.JOINT_STATE, M.joint_state(0, ()), _rclpy_joint_state),
+    (T.JOINT_STATE, M.joint_state(1_234_567_891, T.MEASUREMENT_NAMES, [0.5, -1.25e-4]),
+     _rclpy_joint_state),
+    (T.JOINT_STATE,
+     M.joint_state(3_000_000_001, T.PLANT_STATE_NAMES, np.linspace(-1, 1, 15),
+                   np.linspace(2, 3, 15), [4.5] + [0.0] * 14, frame_id="crank_link"),
+     _rclpy_joint_state),
+    (T.JOINT_STATE, M.joint_state(7, T.COMMAND_NAMES, [float("nan")], effort=[-5.0]),
+     _rclpy_joint_state),
+    (T.DIAGNOSTIC_ARRAY,
+     M.diagnostic_array(42, [
+         {"name": "flexmpc/plant", "level": M.WARN, "message": "late",
+          "values": {"late_commands": 3, "loop_rate_hz": "999.5"}},
+         {"name": "x", "hardware_id": "hw0"},
+     ]),
+     _rclpy_diagnostics),
+    (T.DIAGNOSTIC_ARRAY, M.diagnostic_array(0, []), _rclpy_diagnostics),
+    (T.CLOCK_TYPE, M.clock(5_000_000_123), _rclpy_clock),
+]
+
+
+@pytest.mark.parametrize("ty,msg,to_rclpy", CASES)
+def test_cdr_equals_rclpy_serialize_message(ty, msg, to_rclpy, monkeypatch):
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    ours = cdr.encode(ty, msg)
+    # bit-identical to mcap_ros2's generic serializer (which zeroes its padding too)
+    assert ours == cdr.dynamic_encoder(ty)(_listify(msg))
+    ref_msg = to_rclpy(msg)
+    theirs = serialize_message(ref_msg)
+    # Fast CDR may end its buffer with spare bytes and leaves padding uninitialized: compare
+    # every data byte, and the padding must be zero on our side.
+    assert len(theirs) >= len(ours)
+    pad = _padding_mask(ty, _listify(msg), monkeypatch)
+    a = np.frombuffer(ours, np.uint8)
+    b = np.frombuffer(theirs[: len(ours)], np.uint8)
+    assert np.array_equal(a[~pad], b[~pad])
+    assert not a[pad].any()
+    # and rclpy reads our bytes back as the same message
+    back = deserialize_message(ours, type(ref_msg))
+    if ty == T.JOINT_STATE:  # NaN != NaN: compare field by field with NaN equality
+        assert list(back.name) == list(ref_msg.name)
+        for f in ("position", "velocity", "effort"):
+            np.testing.assert_array_equal(np.asarray(getattr(back, f)),
+                                          np.asarray(getattr(ref_msg, f)))
+        assert back.header == ref_msg.header
+    else:
+        assert back == ref_msg
+
+
+def test_dynamic_fallback_for_other_types():
+    from geometry_msgs.msg import Vector3
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    ours = cdr.encode("geometry_msgs/msg/Vector3", {"x": 1.0, "y": -2.0, "z": 3.5})
+    assert ours[: len(ours)] == serialize_message(Vector3(x=1.0, y=-2.0, z=3.5))[: len(ours)]
+    assert deserialize_message(ours, Vector3) == Vector3(x=1.0, y=-2.0, z=3.5)
+
+
+# ---------------------------------------------------------------------------------------------
+# message builders
+# ---------------------------------------------------------------------------------------------
+def test_time_split_follows_ros_convention():
+    # builtin_interfaces/Time.msg: "-1.7 seconds is represented as {sec: -2, nanosec: 3e8}"
+    assert M.time_msg(-1_700_000_000) == {"sec": -2, "nanosec": 300_000_000}
+    assert M.time_msg(1_700_000_000) == {"sec": 1, "nanosec": 700_000_000}
+    assert M.time_to_ns(M.time_msg(-1_700_000_000)) == -1_700_000_000
+    assert M.stamp_ns_from_s(0.0015) == 1_500_000
+
+
+def test_builders_refuse_bad_input():
+    with pytest.raises(ValueError, match="one entry per name"):
+        M.joint_state(0, ("a", "b"), [1.0])
+    with pytest.raises(ValueError, match="finite"):
+        M.joint_state(float("nan"), ("a",))
+    with pytest.raises(TypeError, match="str"):
+        M.joint_state(0, ("a", 3))
+    with pytest.raises(ValueError, match="int32"):
+        M.time_msg(2**31 * M.NS_PER_S)
+    with pytest.raises(ValueError, match="0..255"):
+        M.diagnostic_array(0, [{"name": "x", "level": 300}])
+    with pytest.raises(ValueError, match="'name'"):
+        M.diagnostic_array(0, [{"level": 0}])
+    with pytest.raises(ValueError, match="finite"):
+        M.stamp_ns_from_s(float("inf"))
+
+
+# ---------------------------------------------------------------------------------------------
+# QoS YAML
+# ---------------------------------------------------------------------------------------------
+def test_qos_yaml_is_rosbag2_jazzy_format():
+    expected = textwrap.dedent(
+        """\
+        - history: keep_last
+          depth: 10
+          reliability: reliable
+          durability: volatile
+          deadline:
+            sec: 9223372036
+            nsec: 854775807
+          lifespan:
+            sec: 9223372036
+            nsec: 854775807
+          liveliness: automatic
+          liveliness_lease_duration:
+            sec: 9223372036
+            nsec: 854775807
+          avoid_ros_namespace_conventions: false"""
+    )
+    assert qos_to_yaml(T.default_qos(T.MEASUREMENT)) == expected
+    assert qos_from_yaml(expected) == [T.default_qos(T.MEASUREMENT)]
+    two = qos_to_yaml([T.TOPIC_QOS[T.REFERENCE], T.TOPIC_QOS[T.CLOCK]])
+    assert qos_from_yaml(two) == [T.TOPIC_QOS[T.REFERENCE], T.TOPIC_QOS[T.CLOCK]]
+    assert qos_from_yaml("[]") == [] and qos_to_yaml([]) == "[]"
+
+
+def test_qos_yaml_reads_integer_enums_of_older_bags():
+    # format of a Humble bag (rosbag2 issue #1237): rmw enum integers
+    old = ("- history: 3\n  depth: 0\n  reliability: 1\n  durability: 1\n  deadline:\n"
+           "    sec: 9223372036\n    nsec: 854775807\n  lifespan:\n    sec: 9223372036\n"
+           "    nsec: 854775807\n  liveliness: 1\n  liveliness_lease_duration:\n"
+           "    sec: 9223372036\n    nsec: 854775807\n  avoid_ros_namespace_conventions: false")
+    (p,) = qos_from_yaml(old)
+    assert (p["history"], p["reliability"], p["durability"], p["liveliness"]) == (
+        "unknown", "reliable", "transient_local", "automatic")
+
+
+def test_qos_presets_follow_design_table():
+    r = T.TOPIC_QOS
+    assert (r[T.REFERENCE]["durability"], r[T.REFERENCE]["depth"]) == ("transient_local", 1)
+    assert (r[T.CLOCK]["reliability"], r[T.CLOCK]["depth"]) == ("best_effort", 1)
+    for t in (T.MEASUREMENT, T.PLANT_STATE, T.STATE_ESTIMATE, T.TORQUE_COMMAND, T.DIAGNOSTICS):
+        assert (r[t]["reliability"], r[t]["durability"], r[t]["history"], r[t]["depth"]) == (
+            "reliable", "volatile", "keep_last", 10)
+    with pytest.raises(ValueError, match="reliability"):
+        T.qos_profile(reliability="sometimes")
+    with pytest.raises(ValueError, match="unknown QoS keys"):
+        T.validate_qos({"depht": 3})
+    d = T.default_qos(T.MEASUREMENT)
+    d["depth"] = 99  # a copy: the preset is unchanged
+    assert T.TOPIC_QOS[T.MEASUREMENT]["depth"] == 10
+
+
+# ---------------------------------------------------------------------------------------------
+# MCAP files
+# ---------------------------------------------------------------------------------------------
+def _write_small(path: Path, n: int = 50) -> list[dict]:
+    sent = []
+    with BagWriter(path, chunk_size=4096) as bag:
+        bag.add_run_metadata({"controller": "mpc", "fc_hz": 1000.0, "perturb": {"L1": 0.8},
+                              "seed": np.int64(3)})
+        for topic, ty in T.TOPIC_TYPES.items():
+            bag.add_topic(topic, ty)
+        for k in range(n):
+            ns = 1_000_000 * k
+            m = M.joint_state(ns, T.MEASUREMENT_NAMES, [0.01 * k, 1e-5 * k])
+            bag.write(T.MEASUREMENT, m, log_time_ns=ns + 250_000)
+            sent.append(m)
+        bag.write(T.DIAGNOSTICS, M.diagnostic_array(5, [{"name": "plant", "values": {"a": 1}}]),
+                  log_time_ns=6)
+        bag.write(T.CLOCK, M.clock(9), log_time_ns=9)
+    return sent
+
+
+def test_file_layout_as_rosbag2_writes_it(tmp_path):
+    p = tmp_path / "a.mcap"
+    _write_small(p)
+    with open(p, "rb") as f:
+        reader = make_reader(f)
+        header = reader.get_header()
+        summary = reader.get_summary()
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert header.profile == "ros2" and header.library.startswith("flexmpc_ros/")
+    schemas = {s.name: s for s in summary.schemas.values()}
+    assert set(schemas) == set(TYPES)  # one schema per type
+    for name, s in schemas.items():
+        assert s.encoding == "ros2msg"
+        assert s.data.decode() == message_definition(name)
+    chans = {c.topic: c for c in summary.channels.values()}
+    assert set(chans) == set(T.TOPIC_TYPES)
+    for topic, c in chans.items():
+        assert c.message_encoding == "cdr"
+        assert c.metadata["offered_qos_profiles"] == qos_to_yaml(T.default_qos(topic))
+        assert c.metadata["topic_type_hash"] == type_hash(T.TOPIC_TYPES[topic])
+    assert summary.statistics.message_count == 52
+    assert summary.chunk_indexes and all(ci.compression == "zstd" for ci in summary.chunk_indexes)
+    run_md = metadata[RUN_METADATA_NAME]
+    assert {k: json.loads(v) for k, v in run_md.items()} == {
+        "controller": "mpc", "fc_hz": 1000.0, "perturb": {"L1": 0.8}, "seed": 3}
+
+
+def test_round_trip_with_official_reader(tmp_path):
+    p = tmp_path / "b.mcap"
+    sent = _write_small(p)
+    with open(p, "rb") as f:
+        got = [
+            (ch.topic, msg.log_time, msg.publish_time, msg.sequence, dec)
+            for _, ch, msg, dec in make_reader(f, decoder_factories=[DecoderFactory()])
+            .iter_decoded_messages(topics=[T.MEASUREMENT])
+        ]
+    assert len(got) == len(sent)
+    for (topic, log_t, pub_t, _seq, dec), m in zip(got, sent, strict=True):
+        assert topic == T.MEASUREMENT
+        stamp = M.time_to_ns(m["header"]["stamp"])
+        assert (log_t, pub_t) == (stamp + 250_000, stamp)  # publish_time = header stamp
+        assert M.time_to_ns(dec.header.stamp) == stamp
+        assert list(dec.name) == m["name"]
+        np.testing.assert_array_equal(np.asarray(dec.position), m["position"])
+        assert list(dec.velocity) == [] and list(dec.effort) == []
+    assert [g[3] for g in got] == list(range(1, len(sent) + 1))  # per-channel sequence
+    run = read_run(p)
+    js = run.joint(T.MEASUREMENT)
+    assert not run.truncated and run.decode_errors == 0
+    np.testing.assert_array_equal(js.position, np.array([m["position"] for m in sent]))
+    assert np.all(np.isnan(js.velocity)) and js.velocity.shape == (len(sent), 2)
+    assert run.metadata["perturb"] == {"L1": 0.8}
+    assert run.diagnostics[0].statuses[0]["values"] == {"a": "1"}
+    assert run.clock_ns.tolist() == [9]
+    assert len(run.joint(T.PLANT_STATE)) == 0  # registered, no messages: empty series
+    assert run.topics[T.PLANT_STATE].count == 0
+
+
+def test_raw_cdr_from_rclpy_round_trip(tmp_path):
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+
+    p = tmp_path / "raw.mcap"
+    msgs = []
+    with BagWriter(p) as bag:
+        bag.add_topic(T.PLANT_STATE, T.JOINT_STATE)
+        for k in range(20):
+            m = JointState()
+            m.header.stamp.sec, m.header.stamp.nanosec = k, 500
+            m.name = list(T.PLANT_STATE_NAMES)
+            m.position = [float(k + i) for i in range(15)]
+            m.velocity = [float(-i) for i in range(15)]
+            m.effort = [1.5 * k] + [0.0] * 14
+            bag.write_raw(T.PLANT_STATE, serialize_message(m), k * 10**9 + 900,
+                          k * 10**9 + 500)
+            msgs.append(m)
+    run = read_run(p)
+    ps = run.joint(T.PLANT_STATE)
+    assert ps.names == T.PLANT_STATE_NAMES
+    np.testing.assert_array_equal(ps.position, np.array([list(m.position) for m in msgs]))
+    np.testing.assert_array_equal(ps.velocity, np.array([list(m.velocity) for m in msgs]))
+    np.testing.assert_array_equal(ps.column("q", "effort"), [1.5 * k for k in range(20)])
+    assert ps.stamp_ns.tolist() == [k * 10**9 + 500 for k in range(20)]
+    assert ps.log_time_ns.tolist() == [k * 10**9 + 900 for k in range(20)]
+
+
+def test_iter_raw_messages_complete_and_truncated(tmp_path):
+    p = tmp_path / "rawit.mcap"
+    payloads = [cdr.encode(T.CLOCK_TYPE, M.clock(k)) for k in range(30)]
+    bag = BagWriter(p)
+    for k, data in enumerate(payloads[:20]):
+        bag.write_raw(T.CLOCK, data, 100 + k, k)
+        bag.write(T.REFERENCE, M.joint_state(k, T.COMMAND_NAMES, [0.5]), 100 + k)
+    bag.flush()
+    flushed = p.stat().st_size
+    for k, data in enumerate(payloads[20:], start=20):
+        bag.write_raw(T.CLOCK, data, 100 + k, k)
+    bag.close()
+    got = list(iter_raw_messages(p, topics=[T.CLOCK]))
+    assert [g.data for g in got] == payloads
+    assert [(g.log_time_ns, g.publish_time_ns) for g in got] == [(100 + k, k) for k in range(30)]
+    assert got[0].type_name == T.CLOCK_TYPE
+    assert qos_from_yaml(got[0].offered_qos_profiles) == [T.TOPIC_QOS[T.CLOCK]]
+    cut = tmp_path / "rawcut.mcap"
+    cut.write_bytes(p.read_bytes()[: flushed + 30])
+    got = list(iter_raw_messages(cut))
+    assert [g.data for g in got if g.topic == T.CLOCK] == payloads[:20]
+    assert sum(g.topic == T.REFERENCE for g in got) == 20
+
+
+def test_writer_refuses_bad_calls(tmp_path):
+    bag = BagWriter(tmp_path / "c.mcap")
+    bag.add_topic("/x", "sensor_msgs/JointState")
+    with pytest.raises(ValueError, match="already registered"):
+        bag.add_topic("/x", T.CLOCK_TYPE)
+    with pytest.raises(ValueError, match="not registered"):
+        bag.write_raw("/unknown", b"\x00\x01\x00\x00", 0)
+    with pytest.raises(ValueError, match="uint64"):
+        bag.write(T.CLOCK, M.clock(0), log_time_ns=-1)
+    with pytest.raises(TypeError, match="nanoseconds"):
+        bag.write(T.CLOCK, M.clock(0), log_time_ns=1.5)
+    with pytest.raises(ValueError, match="encapsulation"):
+        bag.write_raw("/x", b"\x01", 0)
+    with pytest.raises(ValueError, match="starting with '/'"):
+        bag.add_topic("x", T.CLOCK_TYPE)
+    with pytest.raises(TypeError, match="str to str"):
+        bag.add_metadata("m", {"a": 1})
+    bag.close()
+    bag.close()  # idempotent
+    with pytest.raises(RuntimeError, match="closed"):
+        bag.write(T.CLOCK, M.clock(0), 0)
+    with pytest.raises(ValueError, match="compression"):
+        BagWriter(tmp_path / "d.mcap", compression="gzip")
+    with pytest.raises(ValueError, match="chunk_size"):
+        BagWriter(tmp_path / "d.mcap", chunk_size=0)
+
+
+def test_reader_errors(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        read_run(tmp_path / "missing.mcap")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    with pytest.raises(RecordingError, match="not an MCAP"):
+        read_run(bad)
+
+
+# ---------------------------------------------------------------------------------------------
+# crash safety
+# ---------------------------------------------------------------------------------------------
+def test_truncated_after_flush_is_readable(tmp_path):
+    p = tmp_path / "t.mcap"
+    bag = BagWriter(p)  # default chunk size: nothing reaches the disk before a flush
+    bag.add_run_metadata({"controller": "pid"})
+    for k in range(300):
+        bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0]), k)
+    bag.flush()
+    flushed = p.stat().st_size
+    for k in range(300, 400):
+        bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0]), k)
+    bag.close()
+    data = p.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    for n_bytes, expect in ((flushed, 300), (flushed + 7, 300), (flushed + 600, 300),
+                            (len(data) - 20, 400)):
+        cut.write_bytes(data[:n_bytes])
+        run = read_run(cut)
+        assert run.truncated
+        assert len(run.joint(T.MEASUREMENT)) == expect
+        np.testing.assert_array_equal(run.joint(T.MEASUREMENT).column("crank"), np.arange(expect))
+        assert run.metadata == {"controller": "pid"}
+        # the official summary-based path cannot open it; the linear path reads the prefix
+        with open(cut, "rb") as f, pytest.raises(Exception):  # noqa: B017
+            list(make_reader(f).iter_messages())
+        with open(cut, "rb") as f:
+            got = []
+            with pytest.raises(Exception):  # noqa: B017 - EndOfFile at the cut
+                for item in NonSeekingReader(f).iter_messages(log_time_order=False):
+                    got.append(item)
+            if n_bytes < len(data) - 20:
+                assert len(got) == 300
+    cut.write_bytes(data[:8])  # only the magic
+    run = read_run(cut)
+    assert run.truncated and run.message_count == 0
+
+
+def test_flush_interval_keeps_file_readable_while_open(tmp_path):
+    p = tmp_path / "open.mcap"
+    bag = BagWriter(p, flush_interval_s=1e-9)  # flushes on every message
+    for k in range(5):
+        bag.write(T.CLOCK, M.clock(k), k)
+    run = read_run(p)
+    assert run.truncated and run.clock_ns.tolist() == [0, 1, 2, 3, 4]
+    bag.close()
+    assert not read_run(p).truncated
+    with pytest.raises(ValueError, match="flush_interval_s"):
+        BagWriter(tmp_path / "x.mcap", flush_interval_s=0)
+
+
+_KILLED_WRITER = """
+import sys, time
+from flexmpc_ros.recording.bag import BagWriter
+from flexmpc_ros.recording import messages as M, topics as T
+bag = BagWriter(sys.argv[1])
+bag.add_run_metadata({"controller": "mpc"})
+k = 0
+for k in range(2000):
+    bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0]), k)
+bag.flush()
+print("flushed", flush=True)
+while True:  # keeps writing (unflushed) until killed
+    k += 1
+    bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0]), k)
+    if k % 1000 == 0:
+        time.sleep(0.001)
+"""
+
+
+def test_sigkill_after_flush_keeps_flushed_messages(tmp_path):
+    p = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(p)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        t0 = time.monotonic()
+        line = proc.stdout.readline()
+        assert line.strip() == "flushed", f"writer said {line!r}"
+        assert time.monotonic() - t0 < TOL["kill_wait_s"]
+        time.sleep(0.2)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=TOL["kill_wait_s"])
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    run = read_run(p)
+    q = run.joint(T.MEASUREMENT).column("crank")
+    assert run.truncated
+    assert q.size >= 2000
+    np.testing.assert_array_equal(q, np.arange(q.size))  # a gap-free prefix
+    assert run.metadata == {"controller": "mpc"}
