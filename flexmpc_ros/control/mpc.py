@@ -29,11 +29,24 @@ constraints are met exactly whenever they can be (provided the :math:`\ell_1` we
 constraint's multiplier). The only hard constraints act on the torque, and they are always
 compatible (see :meth:`MpcController.step` for the case of a previous torque outside the limits).
 
-Solver: the condensed QP (decision vector of ``hc + 2`` entries) is set up once in OSQP; per step
-only the linear cost and the bounds change (``update(q=, l=, u=)``), the solver is warm-started
-from its previous solution, and the status is checked after every solve. A failed solve (status
-other than *solved* / *solved inaccurate*, or a non-finite result) applies the next move of the
-last successful plan (a shifted plan), clamped to the limits.
+Solver: the condensed QP (``hc`` torque variables plus one slack per finite soft limit) is set
+up once in OSQP; per step only the linear cost and the bounds change (``update(q=, l=, u=)``),
+the solver is warm-started from its previous solution, and the status is checked after every
+solve. A failed solve (status other than *solved* / *solved inaccurate*, a rejected update, or a
+non-finite result) applies the next move of the last successful plan (a shifted plan), clamped
+to the limits.
+
+The problem is posed in the moves, but OSQP (ADMM, a first-order method) is sensitive to
+conditioning, and the move columns of :math:`\Theta` are nearly collinear (a move one period
+later has almost the same effect over a 55-period horizon). The solver therefore works by default
+on the torque *levels* :math:`\tau(k+j) = \tau(k-1) + \sum_{l \le j}\Delta\tau(k+l)`
+(``qp_variables="levels"``): the same minimizer, a Hessian about ten times better conditioned, the
+torque limits as plain bounds and the move limits as differences. The cost is normalized, every
+constraint row has unit norm, and each slack is scaled so that its penalty gradient is no larger
+than the tracking cost's (OSQP's adaptive step otherwise stalls on one huge dual variable).
+Soft limits cost iterations: expect tens to hundreds more while one is active (more with a
+larger :math:`\ell_1` weight), and most when a limit is pressed on over the whole horizon
+(every row active at once); ``soft_stride`` thins the constrained steps.
 
 Delay (``delay_steps = 1``): the torque computed from the measurement of period :math:`k` is
 applied one period later, so during period :math:`k` the plant still runs on
@@ -307,34 +320,33 @@ class MpcController:
     Notes
     -----
     The cost in the moves is :math:`\Delta\mathcal U^T H \Delta\mathcal U + 2 (G s + g_r r)^T
-    \Delta\mathcal U` + const, with ``s = [x_hat, tau_prev]``. For ADMM's sake the QP is
-    *whitened*: with the Cholesky factor :math:`2H = R^T R` the solver works on
-    :math:`v = R\,\Delta\mathcal U` (so OSQP's ``P`` is the identity), the slacks are scaled the
-    same way (:math:`\sigma = \theta / \sqrt{2\rho_2}`), and every constraint row is scaled to
-    unit norm. The minimizer is the same; OSQP then converges in a few tens of iterations
-    where the raw condensed QP (near-collinear move columns) needs hundreds.
+    \Delta\mathcal U` + const, with ``s = [x_hat, tau_prev]``. The solver's variables ``v``
+    give the moves as ``dU = M v + m tau_prev``: ``levels`` (default) ``M`` = first differences,
+    ``m = -e_0``; ``moves`` ``M = I``; ``whitened`` ``M = R^-1`` with ``2cH = R^T R`` (an identity
+    Hessian, but ill-conditioned move bounds). Terms in ``tau_prev`` are folded into the maps
+    of ``s``.
 
     Decision vector ``theta`` (``nv = hc + [q limits] + [u10 limit]`` entries)::
 
-        theta = [ v_0 ... v_{hc-1} | th_q        | th_u        ]
-                  R dU (whitened)    q slack       u10 slack      (slacks only if the limit
-                                     sqrt(2 l2_q)  sqrt(2 l2_u)    is finite)
-                                     * sigma_q     * sigma_u
+        theta = [ v_0 ... v_{hc-1} | th_q            | th_u            ]
+                  torques [N m]      q slack / k_q     u10 slack / k_u    (a slack only if
+                  (levels)           [rad / rad]       [m / m]            its limit is finite)
 
-    Constraint rows (each row then divided by its norm ``E``; ``Ri = R^-1``, ``L`` the
-    lower-triangular matrix of ones)::
+    Constraint rows (each then divided by its norm; ``L`` lower-triangular ones, ``a = 1 + L m``,
+    ``Psi_q s`` etc. include the folded ``tau_prev`` terms)::
 
-        rows          A block                    bounds (lower .. upper)
-        tau   (hc)    [L Ri, 0]                  -tau_max - tau_prev .. tau_max - tau_prev
-        box   (hc)    [Ri, 0]                    -dtau_max .. dtau_max
-        slack (0-2)   [0, I]                     0 .. inf
-        q_hi  (hp)    [Theta_q Ri, -1/sq_q]      -inf .. q_max - Psi_q s
-        q_lo  (hp)    [Theta_q Ri, +1/sq_q]      q_min - Psi_q s .. inf
-        u_hi  (hp)    [Theta_u Ri, -1/sq_u]      -inf .. u10_max - Psi_u s
-        u_lo  (hp)    [Theta_u Ri, +1/sq_u]      -u10_max - Psi_u s .. inf
+        rows          A block                   bounds (lower .. upper)
+        tau   (hc)    [L M, 0]                  -tau_max - a tau_prev .. tau_max - a tau_prev
+        box   (hc)    [M, 0]                    -dtau_max - m tau_prev .. dtau_max - m tau_prev
+        slack (0-2)   [0, I]                    0 .. inf
+        q_hi  (nr)    [Theta_q M, -k_q, 0]      -inf .. q_max - Psi_q s
+        q_lo  (nr)    [Theta_q M, +k_q, 0]      q_min - Psi_q s .. inf
+        u_hi  (nr)    [Theta_u M, 0, -k_u]      -inf .. u10_max - Psi_u s
+        u_lo  (nr)    [Theta_u M, 0, +k_u]      -u10_max - Psi_u s .. inf
 
-    ``P`` and ``A`` are set up once (``A`` changes only when the weights do:
-    ``update(Ax=...)``); a step writes only ``q``, ``l``, ``u``.
+    with ``nr = ceil(hp / soft_stride)`` constrained prediction steps. ``P`` and ``A`` are set
+    up once; they change only when the weights do (``update(Px=, Ax=)``, same pattern). A step
+    writes only ``q``, ``l``, ``u``.
     """
 
     def __init__(self, sys: LinearSystem, config: MpcConfig | None = None):

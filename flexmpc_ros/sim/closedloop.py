@@ -248,8 +248,8 @@ class ControlLoop:
 def simulate(scenario: Scenario, recorder=None) -> SimResult:
     """Run ``scenario`` in process; optionally write every topic to ``recorder``.
 
-    ``recorder`` is a :class:`flexmpc_ros.sim.record.SimRecorder` (or anything with its
-    ``control``/``plant`` methods).
+    ``recorder`` is a :class:`flexmpc_ros.recording.simrec.SimRecorder` (anything with its
+    ``start``/``control``/``plant``/``finish`` methods); the math never imports it.
     """
     from flexmpc_ros.model.plant import PlantFault
 
@@ -291,6 +291,7 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
                 status.append(res.status)
             if recorder is not None:
                 recorder.control(plant.t_s, y, u, blocks, loop.last_mpc)
+        x_start = plant.x
         try:
             plant.step(u, PLANT_DT_S)
         except PlantFault as exc:
@@ -300,7 +301,7 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
         taus[i] = plant.last_tau_applied_nm
         xs[i + 1] = plant.x
         if recorder is not None:
-            recorder.plant(plant.t_s - PLANT_DT_S, plant, taus[i], i)
+            recorder.plant(i * PLANT_DT_S, x_start, taus[i])
     taus[n_done] = taus[n_done - 1] if n_done > 0 else 0.0
     t = np.arange(N + 1) * PLANT_DT_S
     model = plant.model

@@ -1,0 +1,367 @@
+"""What every flexmpc node shares: QoS, diagnostics, statistics, the process entry point.
+
+- :func:`qos` turns the plain QoS dicts of :mod:`flexmpc_ros.recording.topics` into
+  ``rclpy.qos.QoSProfile`` (one source for nodes, recorder and recordings). Publishers and
+  subscriptions are created with ``QoSOverridingOptions.with_default_policies()``, so every
+  topic's history/depth/reliability/durability is also a (read-only) ROS parameter
+  ``qos_overrides.<topic>.<publisher|subscription>.<policy>``, as in rclcpp.
+- :class:`Diagnostics` publishes ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` from a
+  steady-clock timer (wall time, also under ``use_sim_time``), one status per node with its
+  loop rate, deadline misses, stale/invalid inputs, solver figures, and the matched-endpoint
+  counts that the launcher reads to know the graph is connected.
+- :func:`run_node` is the Jazzy ``main`` pattern (init, EventsExecutor, spin, interrupt
+  handling, destroy, try_shutdown). SIGINT and SIGTERM both shut the context down (rclpy's
+  default signal handlers); the loop then leaves ``spin_once`` and the node's ``close()`` runs.
+  ``EventsExecutor.spin()`` of this rclpy (7.1) does not return after a signal (it spins at
+  full CPU), so the loop calls ``spin_once(timeout_sec=0.1)`` and checks ``rclpy.ok()``.
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    LivelinessPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+from rclpy.qos_overriding_options import QoSOverridingOptions
+
+from ..recording import topics as T
+from ..recording.topics import DURATION_INFINITE, default_qos, validate_qos
+
+OK, WARN, ERROR, STALE = 0, 1, 2, 3
+NS_PER_S = 1_000_000_000
+
+#: Exit status of a node whose parameters were refused at start or which failed to set up.
+EXIT_START_FAILURE = 1
+
+_HISTORY = {
+    "system_default": HistoryPolicy.SYSTEM_DEFAULT,
+    "keep_last": HistoryPolicy.KEEP_LAST,
+    "keep_all": HistoryPolicy.KEEP_ALL,
+}
+_RELIABILITY = {
+    "system_default": ReliabilityPolicy.SYSTEM_DEFAULT,
+    "reliable": ReliabilityPolicy.RELIABLE,
+    "best_effort": ReliabilityPolicy.BEST_EFFORT,
+    "best_available": ReliabilityPolicy.BEST_AVAILABLE,
+}
+_DURABILITY = {
+    "system_default": DurabilityPolicy.SYSTEM_DEFAULT,
+    "transient_local": DurabilityPolicy.TRANSIENT_LOCAL,
+    "volatile": DurabilityPolicy.VOLATILE,
+    "best_available": DurabilityPolicy.BEST_AVAILABLE,
+}
+_LIVELINESS = {
+    "system_default": LivelinessPolicy.SYSTEM_DEFAULT,
+    "automatic": LivelinessPolicy.AUTOMATIC,
+    "manual_by_topic": LivelinessPolicy.MANUAL_BY_TOPIC,
+    "best_available": LivelinessPolicy.BEST_AVAILABLE,
+}
+
+
+def _duration(d: dict) -> Duration | None:
+    if d == DURATION_INFINITE:
+        return None
+    return Duration(seconds=d["sec"], nanoseconds=d["nsec"])
+
+
+def qos_from_dict(d: Mapping) -> QoSProfile:
+    """``rclpy.qos.QoSProfile`` of a QoS dict in rosbag2's vocabulary (recording.topics).
+
+    Raises
+    ------
+    ValueError
+        For an invalid dict or a policy rclpy cannot express (e.g. ``unknown``).
+    """
+    d = validate_qos(dict(d))
+    try:
+        kwargs = {
+            "history": _HISTORY[d["history"]],
+            "depth": d["depth"],
+            "reliability": _RELIABILITY[d["reliability"]],
+            "durability": _DURABILITY[d["durability"]],
+            "liveliness": _LIVELINESS[d["liveliness"]],
+            "avoid_ros_namespace_conventions": d["avoid_ros_namespace_conventions"],
+        }
+    except KeyError as exc:
+        raise ValueError(f"QoS policy value {exc} cannot be used by a node") from None
+    for key in ("deadline", "lifespan", "liveliness_lease_duration"):
+        dur = _duration(d[key])
+        if dur is not None:
+            kwargs[key] = dur
+    return QoSProfile(**kwargs)
+
+
+def qos(topic: str, depth: int | None = None) -> QoSProfile:
+    """The QoS of a project topic (design.md's table), optionally with another depth."""
+    d = default_qos(topic)
+    if depth is not None:
+        d["depth"] = int(depth)
+    return qos_from_dict(d)
+
+
+def qos_to_dict(profile: QoSProfile) -> dict:
+    """Inverse of :func:`qos_from_dict` for the policies the recordings store."""
+    inv = {
+        "history": {v: k for k, v in _HISTORY.items()},
+        "reliability": {v: k for k, v in _RELIABILITY.items()},
+        "durability": {v: k for k, v in _DURABILITY.items()},
+    }
+    return T.qos_profile(
+        history=inv["history"].get(profile.history, "keep_last"),
+        depth=int(profile.depth),
+        reliability=inv["reliability"].get(profile.reliability, "reliable"),
+        durability=inv["durability"].get(profile.durability, "volatile"),
+    )
+
+
+QOS_OVERRIDES = QoSOverridingOptions.with_default_policies
+
+
+# ---------------------------------------------------------------------- statistics
+class RateMeter:
+    """Events per second over a sliding window of wall time (steady clock)."""
+
+    def __init__(self, window_s: float = 1.0):
+        self.window_s = float(window_s)
+        self._t: deque[float] = deque()
+        self.count = 0
+
+    def tick(self, t: float | None = None) -> None:
+        t = time.monotonic() if t is None else t
+        self._t.append(t)
+        self.count += 1
+        while self._t and t - self._t[0] > self.window_s:
+            self._t.popleft()
+
+    def rate_hz(self, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        while self._t and now - self._t[0] > self.window_s:
+            self._t.popleft()
+        if len(self._t) < 2:
+            return 0.0
+        span = self._t[-1] - self._t[0]
+        return (len(self._t) - 1) / span if span > 0 else 0.0
+
+
+class Samples:
+    """Last ``n`` samples of a figure (latency, solve time) with median / p99 / max."""
+
+    def __init__(self, n: int = 2000):
+        self._buf = np.full(int(n), np.nan)
+        self._i = 0
+        self.count = 0
+
+    def add(self, v: float) -> None:
+        self._buf[self._i] = v
+        self._i = (self._i + 1) % self._buf.size
+        self.count += 1
+
+    def stats(self, scale: float = 1.0) -> dict[str, float]:
+        vals = self._buf[np.isfinite(self._buf)]
+        if vals.size == 0:
+            return {"median": math.nan, "p99": math.nan, "max": math.nan}
+        return {
+            "median": float(np.median(vals)) * scale,
+            "p99": float(np.percentile(vals, 99.0)) * scale,
+            "max": float(np.max(vals)) * scale,
+        }
+
+
+def fmt(v) -> str:
+    """A diagnostic value as text (floats with 6 significant digits, NaN as ``nan``)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+# ---------------------------------------------------------------------- diagnostics
+class Diagnostics:
+    """Periodic ``/diagnostics`` publisher of one node.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    status : callable
+        ``status() -> (level, message, values)``: level ``OK``/``WARN``/``ERROR``/``STALE``,
+        a message a person understands, and ``{key: value}`` (values become text).
+    period_s : float
+        Publishing period [s] of wall time (steady clock, so it runs under ``use_sim_time``).
+    endpoints : callable, optional
+        ``endpoints() -> {key: matched count}``; added to the values as
+        ``matched <pub|sub> <topic>`` (read by the launcher's connectivity check).
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        status: Callable[[], tuple[int, str, dict]],
+        period_s: float = 0.2,
+        endpoints: Callable[[], dict[str, int]] | None = None,
+    ):
+        self._node = node
+        self._status = status
+        self._endpoints = endpoints
+        self.name = node.get_fully_qualified_name().lstrip("/")
+        self.hardware_id = f"flexmpc_ros pid {os.getpid()}"
+        self._pub = node.create_publisher(DiagnosticArray, T.DIAGNOSTICS, qos(T.DIAGNOSTICS))
+        self._timer = node.create_timer(
+            float(period_s), self.publish, clock=Clock(clock_type=ClockType.STEADY_TIME)
+        )
+        self.published = 0
+
+    def publish(self) -> None:
+        """Publish the node's status now."""
+        level, message, values = self._status()
+        st = DiagnosticStatus()
+        st.level = bytes([int(level) & 0xFF])
+        st.name = self.name
+        st.message = message
+        st.hardware_id = self.hardware_id
+        kv = [KeyValue(key=k, value=fmt(v)) for k, v in values.items()]
+        if self._endpoints is not None:
+            kv += [KeyValue(key=f"matched {k}", value=str(v)) for k, v in self._endpoints().items()]
+        st.values = kv
+        arr = DiagnosticArray()
+        arr.header.stamp = self._node.get_clock().now().to_msg()
+        arr.status = [st]
+        self._pub.publish(arr)
+        self.published += 1
+
+    def wait_delivered(self, timeout_s: float = 1.0) -> bool:
+        """Block until subscribers acknowledged what was published (reliable QoS)."""
+        return self._pub.wait_for_all_acked(Duration(seconds=timeout_s))
+
+
+def endpoint_counts(publishers: Mapping[str, object], subscriptions: Mapping[str, object]):
+    """A callable reporting matched counts: ``{"pub <topic>": n, "sub <topic>": m}``."""
+
+    def counts() -> dict[str, int]:
+        out = {f"pub {t}": p.get_subscription_count() for t, p in publishers.items()}
+        out.update({f"sub {t}": s.get_publisher_count() for t, s in subscriptions.items()})
+        return out
+
+    return counts
+
+
+def stamp_ns_of(msg_time) -> int:
+    """``builtin_interfaces/Time`` -> integer nanoseconds."""
+    return int(msg_time.sec) * NS_PER_S + int(msg_time.nanosec)
+
+
+def wall_ns() -> int:
+    """System (ROS wall) time [ns], the clock of realtime stamps."""
+    return time.time_ns()
+
+
+# ---------------------------------------------------------------------- entry point
+class FlexNode(Node):
+    """A node the :func:`run_node` loop can stop.
+
+    ``finished`` ends the loop, ``exit_code`` is the process status, :meth:`request_stop` is
+    called on SIGINT/SIGTERM (default: finish at once; the recorder first drains its queues),
+    :meth:`close` releases resources after the loop (the context is still valid, so a node may
+    publish a last status there).
+    """
+
+    finished: bool = False
+    exit_code: int = 0
+    stop_requested: bool = False
+
+    def request_stop(self) -> None:
+        """A stop signal arrived: finish (override to drain first)."""
+        self.stop_requested = True
+        self.finished = True
+
+    def close(self) -> None:
+        """Release resources (files, a last diagnostics message)."""
+
+
+def run_node(factory: Callable[[], FlexNode], args: list[str] | None = None) -> int:
+    """Run one node in its own process until it finishes or SIGINT/SIGTERM arrives.
+
+    Parameters
+    ----------
+    factory : callable
+        Builds the node (after ``rclpy.init``). A ``ValueError`` or ``OSError`` raised there is
+        a start failure: its message goes to stderr and the exit status is
+        :data:`EXIT_START_FAILURE`.
+    args : list of str, optional
+        Command-line arguments (``--ros-args ...``); default ``sys.argv``.
+
+    Returns
+    -------
+    int
+        Exit status: the node's ``exit_code`` (0 unless it failed).
+
+    Notes
+    -----
+    The process installs its own SIGINT/SIGTERM handlers (rclpy's are disabled with
+    ``SignalHandlerOptions.NO``): the first signal calls ``node.request_stop()`` and the loop
+    runs on until the node says ``finished`` (so the recorder can take what is still queued);
+    a second signal stops at once. The handler runs in the main thread between two
+    ``spin_once`` calls, at most 0.1 s after the signal.
+    """
+    import signal
+
+    from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node: FlexNode | None = None
+    hits = {"n": 0}
+
+    def on_signal(signum, _frame):
+        hits["n"] += 1
+        if node is None or hits["n"] > 1:
+            raise KeyboardInterrupt
+        node.request_stop()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    rc = 0
+    try:
+        try:
+            node = factory()
+        except (ValueError, OSError) as exc:
+            print(f"{_prog()}: cannot start: {exc}", file=sys.stderr, flush=True)
+            return EXIT_START_FAILURE
+        executor = EventsExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not node.finished:
+            executor.spin_once(timeout_sec=0.1)
+        rc = node.exit_code
+    except (KeyboardInterrupt, ExternalShutdownException):
+        rc = node.exit_code if node is not None else 0
+    finally:
+        try:
+            if node is not None:
+                try:
+                    node.close()
+                finally:
+                    node.destroy_node()
+        finally:
+            rclpy.try_shutdown()
+            for s, h in old.items():
+                signal.signal(s, h)
+    return rc
+
+
+def _prog() -> str:
+    return os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "flexmpc node"

@@ -1,0 +1,279 @@
+"""recorder_node: records the flexmpc topics to a rosbag2-compatible MCAP file.
+
+Subscribes to every topic raw (CDR bytes, no deserialization) and writes them with
+:class:`flexmpc_ros.recording.bag.BagWriter`:
+
+- ``log_time`` = receive time on the node's clock (system time; simulated time under
+  ``use_sim_time``, as rosbag2 does), ``publish_time`` = the message's header stamp, read from the
+  CDR bytes (``int32 sec``, ``uint32 nanosec`` at bytes 4..12; every recorded type starts with a
+  Header or a Time);
+- subscriptions with the topic's QoS (reliable where the publishers are reliable, transient
+  local for ``/flexmpc/reference`` so the latched reference is recorded) and a deep queue
+  (``depth``, default 10000 messages, 10 s of a 1 kHz topic) so that a stall of the recorder
+  loses nothing;
+- the chunk in progress is flushed every ``flush_period_s`` (default 0.1 s), so a SIGKILL loses
+  at most that much;
+- on SIGINT/SIGTERM it keeps taking messages until none arrived for ``drain_s`` (at most
+  ``max_drain_s``), then writes the summary and closes the file; the exit status is 0;
+- an unwritable path at start, or a write error later (disk full), is reported on stderr and
+  ``/diagnostics`` (ERROR) and the recorder exits with status 1; other nodes are unaffected.
+
+Lost messages are counted from the middleware's ``message_lost`` events and reported as
+``messages_lost`` in the recorder's diagnostics (which :func:`flexmpc_ros.analysis.runs.
+realtime_metrics` reads).
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+from rclpy.event_handler import SubscriptionEventCallbacks
+
+from ..recording import topics as T
+from ..recording.bag import BagWriter
+from ..recording.topics import TOPIC_TYPES, default_qos
+from . import common
+from .codec import header_stamp_ns
+from .common import ERROR, OK, WARN, Diagnostics, FlexNode, RateMeter, qos, run_node
+from .params import ConfigParameters
+
+
+def _msg_class(type_name: str):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+
+    classes = {T.JOINT_STATE: JointState, T.DIAGNOSTIC_ARRAY: DiagnosticArray, T.CLOCK_TYPE: Clock}
+    return classes[type_name]
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """Settings of :class:`RecorderNode`."""
+
+    path: str = field(default="", metadata={"doc": "output MCAP file (required)", "unit": ""})
+    topics: str = field(
+        default="",
+        metadata={"doc": "comma-separated topics to record (empty: all flexmpc topics)",
+                  "unit": ""},
+    )
+    flush_period_s: float = field(
+        default=0.1,
+        metadata={"doc": "end the chunk in progress and hand it to the OS this often (what a "
+                  "SIGKILL can lose)", "unit": "s", "min": 0.001, "max": 60.0},
+    )
+    depth: int = field(
+        default=10000,
+        metadata={"doc": "subscription queue depth per topic (keep last)", "unit": "messages",
+                  "min": 1, "max": 1_000_000},
+    )
+    compression: str = field(
+        default="zstd", metadata={"doc": "chunk compression: zstd, lz4 or none", "unit": ""}
+    )
+    run_metadata: str = field(
+        default="",
+        metadata={"doc": "JSON object written as the recording's 'flexmpc_run' metadata",
+                  "unit": ""},
+    )
+    drain_s: float = field(
+        default=0.2,
+        metadata={"doc": "after a stop signal, close once no message arrived for this long",
+                  "unit": "s", "min": 0.0, "max": 10.0},
+    )
+    max_drain_s: float = field(
+        default=2.0,
+        metadata={"doc": "after a stop signal, close after this long at the latest", "unit": "s",
+                  "min": 0.0, "max": 60.0},
+    )
+    diagnostics_period_s: float = field(
+        default=0.2,
+        metadata={"doc": "period of the /diagnostics status", "unit": "s", "min": 0.01,
+                  "max": 60.0},
+    )
+
+    def __post_init__(self):
+        if not isinstance(self.path, str) or not self.path:
+            raise ValueError(f"RecorderConfig.path must be a file name, got {self.path!r}")
+        for t in self.topic_list:
+            if not t.startswith("/"):
+                raise ValueError(f"RecorderConfig.topics must be absolute names, got {t!r}")
+            if t not in TOPIC_TYPES:
+                raise ValueError(
+                    f"RecorderConfig.topics: unknown topic {t!r}; expected some of "
+                    f"{sorted(TOPIC_TYPES)}"
+                )
+        if self.compression not in ("zstd", "lz4", "none"):
+            raise ValueError(
+                f"RecorderConfig.compression must be zstd, lz4 or none, got {self.compression!r}"
+            )
+        for name in ("flush_period_s", "drain_s", "max_drain_s", "diagnostics_period_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"RecorderConfig.{name} must be a finite number, got {v!r}")
+        if self.run_metadata:
+            try:
+                md = json.loads(self.run_metadata)
+            except ValueError as exc:
+                raise ValueError(f"RecorderConfig.run_metadata is not JSON: {exc}") from None
+            if not isinstance(md, dict):
+                raise ValueError(
+                    f"RecorderConfig.run_metadata must be a JSON object, got {type(md).__name__}"
+                )
+
+    @property
+    def topic_list(self) -> tuple[str, ...]:
+        items = [t.strip() for t in self.topics.split(",") if t.strip()]
+        return tuple(items) if items else tuple(TOPIC_TYPES)
+
+
+class RecorderNode(FlexNode):
+    """Raw subscriptions to the flexmpc topics, written to MCAP (module docstring)."""
+
+    def __init__(self, **kwargs):
+        super().__init__("recorder", **kwargs)
+        self.params = ConfigParameters(
+            self, RecorderConfig, read_only=set(RecorderConfig.__dataclass_fields__) - {
+                "flush_period_s", "drain_s", "max_drain_s"},
+        )
+        cfg = self.params.config
+        self.bag = BagWriter(cfg.path, compression=cfg.compression)
+        self.counts: dict[str, int] = {}
+        self.lost = 0
+        self.bad_stamps = 0
+        self.write_error: str | None = None
+        self._rate = RateMeter()
+        self._last_msg = time.monotonic()
+        self._stop_at: float | None = None
+        try:
+            if cfg.run_metadata:
+                self.bag.add_run_metadata(json.loads(cfg.run_metadata))
+            for topic in cfg.topic_list:
+                self.bag.add_topic(topic, TOPIC_TYPES[topic], default_qos(topic))
+        except Exception:
+            self.bag.close()
+            raise
+        self._subs = {}
+        for topic in cfg.topic_list:
+            self.counts[topic] = 0
+            events = SubscriptionEventCallbacks(message_lost=self._on_lost)
+            self._subs[topic] = self.create_subscription(
+                _msg_class(TOPIC_TYPES[topic]), topic, self._callback(topic),
+                qos(topic, depth=cfg.depth), raw=True, event_callbacks=events,
+            )
+        self._flush_timer = self.create_timer(
+            cfg.flush_period_s, self._on_flush_timer,
+            clock=common.Clock(clock_type=common.ClockType.STEADY_TIME),
+        )
+        self._flush_period = cfg.flush_period_s
+        self.diagnostics = Diagnostics(
+            self, self._status, cfg.diagnostics_period_s,
+            common.endpoint_counts({}, self._subs),
+        )
+        self.get_logger().info(f"recording {len(self._subs)} topics to {cfg.path}")
+
+    # ------------------------------------------------------------------ messages
+    def _callback(self, topic: str):
+        clock = self.get_clock()
+        bag = self.bag
+        counts = self.counts
+
+        def on_message(data: bytes) -> None:
+            if self.write_error is not None:
+                return
+            log_ns = clock.now().nanoseconds
+            pub_ns = header_stamp_ns(data)
+            if pub_ns is None or pub_ns < 0:
+                self.bad_stamps += 1
+                pub_ns = log_ns
+            try:
+                bag.write_raw(topic, data, log_ns, pub_ns)
+            except OSError as exc:
+                self._fail(f"cannot write {bag.path}: {exc}")
+                return
+            except ValueError:  # not CDR (should not happen on a typed topic)
+                self.bad_stamps += 1
+                return
+            counts[topic] += 1
+            self._last_msg = time.monotonic()
+            self._rate.tick(self._last_msg)
+
+        return on_message
+
+    def _on_lost(self, status) -> None:
+        self.lost += int(status.total_count_change)
+
+    def _fail(self, message: str) -> None:
+        self.write_error = message
+        self.exit_code = common.EXIT_START_FAILURE
+        print(f"recorder_node: {message}", file=sys.stderr, flush=True)
+        self.get_logger().error(message)
+        try:
+            self.diagnostics.publish()
+        except Exception:  # noqa: BLE001 - reporting must not mask the write error
+            pass
+        self.finished = True
+
+    def _on_flush_timer(self) -> None:
+        upd = self.params.take_update()
+        if upd is not None and upd.flush_period_s != self._flush_period:
+            self._flush_period = upd.flush_period_s
+            self._flush_timer.timer_period_ns = int(upd.flush_period_s * 1e9)
+        if self.write_error is None and not self.bag.closed:
+            try:
+                self.bag.flush()
+            except OSError as exc:
+                self._fail(f"cannot write {self.bag.path}: {exc}")
+                return
+        if self._stop_at is not None:
+            cfg = self.params.config
+            now = time.monotonic()
+            if now - self._last_msg >= cfg.drain_s or now - self._stop_at >= cfg.max_drain_s:
+                self.finished = True
+
+    # ------------------------------------------------------------------ stop
+    def request_stop(self) -> None:
+        """Drain: keep recording until the topics went quiet (``drain_s``), then finish."""
+        self.stop_requested = True
+        if self._stop_at is None:
+            self._stop_at = time.monotonic()
+        if self.params.config.drain_s <= 0.0:
+            self.finished = True
+
+    def close(self) -> None:
+        if not self.bag.closed:
+            try:
+                self.bag.close()
+            except OSError as exc:
+                self.exit_code = common.EXIT_START_FAILURE
+                print(f"recorder_node: cannot finish {self.bag.path}: {exc}", file=sys.stderr)
+        total = sum(self.counts.values())
+        self.get_logger().info(
+            f"closed {self.bag.path}: {total} messages, {self.lost} lost"
+        )
+
+    def _status(self):
+        values = {
+            "messages": sum(self.counts.values()),
+            "messages_lost": self.lost,
+            "rate_hz": self._rate.rate_hz(),
+            "bad_stamps": self.bad_stamps,
+            "path": str(self.bag.path),
+        }
+        values.update({f"count {t}": n for t, n in self.counts.items()})
+        if self.write_error is not None:
+            return ERROR, self.write_error, values
+        if self.lost:
+            return WARN, f"{self.lost} messages lost", values
+        return OK, "recording", values
+
+
+def main(args=None) -> int:
+    """Entry point of the ``recorder_node`` executable."""
+    return run_node(RecorderNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
