@@ -149,9 +149,9 @@ class MpcConfig:
                  1, 500)
     w_q: float = _f(1.0, "weight on the squared crank tracking error (r - q)^2", "1/rad^2",
                     0.0, 1e15)
-    w_u10: float = _f(1.0e5, "weight on the squared mid-span deflection u10_local^2", "1/m^2",
+    w_u10: float = _f(3.0e3, "weight on the squared mid-span deflection u10_local^2", "1/m^2",
                       0.0, 1e20)
-    w_dtau: float = _f(1.0e-4, "weight on the squared torque move dtau^2 (> 0: keeps the "
+    w_dtau: float = _f(1.0e-3, "weight on the squared torque move dtau^2 (> 0: keeps the "
                        "Hessian positive definite)", "1/(N m)^2", 0.0, 1e15, lo_open=True)
     w_tau: float = _f(0.0, "weight on the squared torque tau^2 over the prediction horizon",
                       "1/(N m)^2", 0.0, 1e15)

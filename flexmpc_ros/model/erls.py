@@ -498,12 +498,18 @@ class ErlsModel:
         """Undamped natural frequencies [Hz] of the linearization at ``q0``, ascending.
 
         ``locked=False``: crank free (the first entry is the rigid mode, 0 Hz);
-        ``locked=True``: crank held at q0.
+        ``locked=True``: motor shaft held, i.e. the hub angle ``q + uA`` fixed.
         """
         import scipy.linalg
 
         Mbar, _, Kbar = self.rest_matrices(q0)
         if locked:
-            Mbar, Kbar = Mbar[:-1, :-1], Kbar[:-1, :-1]
+            # z = T r with r the elastic coordinates and q = -uA (hub fixed), or q = 0
+            n = self.n_elastic
+            T = np.zeros((n + 1, n))
+            T[:n, :n] = np.eye(n)
+            if self.i_uA is not None:
+                T[n, self.i_uA] = -1.0
+            Mbar, Kbar = T.T @ Mbar @ T, T.T @ Kbar @ T
         w2 = scipy.linalg.eigh(Kbar, Mbar, eigvals_only=True)
         return np.sqrt(np.clip(w2, 0.0, None)) / (2 * np.pi)

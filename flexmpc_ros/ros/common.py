@@ -324,7 +324,11 @@ def run_node(factory: Callable[[], FlexNode], args: list[str] | None = None) -> 
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # noqa: BLE001 - rcl rejects the --ros-args: say why, exit nonzero
+        print(f"{_prog()}: cannot start: {exc}", file=sys.stderr, flush=True)
+        return EXIT_START_FAILURE
     node: FlexNode | None = None
     hits = {"n": 0}
 

@@ -62,8 +62,15 @@ _ROS_TYPE = {
 
 def field_kinds(cls) -> dict[str, str]:
     """``{field: "bool" | "int" | "float" | "str"}`` of a config dataclass (from its defaults)."""
-    defaults = cls()
-    return {f.name: _kind(getattr(defaults, f.name)) for f in dataclasses.fields(cls)}
+    return {f.name: _kind(_default(f)) for f in dataclasses.fields(cls)}
+
+
+def _default(f: dataclasses.Field):
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    raise TypeError(f"config field {f.name} has no default")
 
 
 def describe(f: dataclasses.Field, kind: str, read_only: bool, name: str) -> ParameterDescriptor:
@@ -138,7 +145,6 @@ class ConfigParameters:
         self._cls = cls
         self._prefix = prefix
         self._check = check
-        base = cls() if defaults is None else defaults
         self._fields = {f.name: f for f in dataclasses.fields(cls)}
         ro_all = read_only is True
         ro = set(self._fields) if ro_all else set(read_only or ())
@@ -149,7 +155,7 @@ class ConfigParameters:
         self._kinds: dict[str, str] = {}
         self._names: dict[str, str] = {}  # parameter name -> field name
         for name, f in self._fields.items():
-            value = getattr(base, name)
+            value = _default(f) if defaults is None else getattr(defaults, name)
             kind = _kind(value)
             self._kinds[name] = kind
             pname = prefix + name

@@ -30,6 +30,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 
 from ..recording import topics as T
@@ -165,7 +166,7 @@ class RecorderNode(FlexNode):
             )
         self._flush_timer = self.create_timer(
             cfg.flush_period_s, self._on_flush_timer,
-            clock=common.Clock(clock_type=common.ClockType.STEADY_TIME),
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
         )
         self._flush_period = cfg.flush_period_s
         self.diagnostics = Diagnostics(
