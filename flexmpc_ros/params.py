@@ -54,7 +54,7 @@ class PlantParams:
     (the printed 11.102e-10 contradicts the 6 mm square section; see docs/model.md).
     """
 
-    E: float = _f(210e9, "Young's modulus", "Pa", 1e6, 1e13)
+    E: float = _f(210e9, "Young's modulus", "Pa", 1e6, 1e16)
     J: float = _f(1.1102e-10, "flexural (second) moment of area of the section", "m^4", 1e-16, 1e-4)
     A: float = _f(36e-6, "cross-section area (6 mm x 6 mm), for the axial stiffness EA", "m^2",
                   1e-10, 1e-1)

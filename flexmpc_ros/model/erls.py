@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flexmpc_ros.model.elements import erls_local_matrices, transform
-from flexmpc_ros.model.kinematics import LinkAngles, link_angles
+from flexmpc_ros.model.kinematics import DeadPointError, LinkAngles, link_angles
 from flexmpc_ros.model.linear import LinearSystem
 from flexmpc_ros.params import PlantParams
 
@@ -234,6 +234,11 @@ class ErlsModel:
         self.i_u9 = mesh.index["u9"]
         self.i_u10 = mesh.index["u10"]
         self.i_q = n  # q within z = [u, q]
+        # work arrays of frozen_coefficients
+        self._frozen_vectors = np.zeros((nf, 4))
+        self._row_op = np.zeros((n + 1, nf))
+        self._row_op[:n, :n] = np.eye(n)
+        self._cols_work = np.zeros((nf, 3 * n + 3))
 
     # ------------------------------------------------------------------ kinematics
     def angles(self, q: float) -> LinkAngles:
@@ -353,43 +358,46 @@ class ErlsModel:
         where every configuration-dependent matrix is frozen at ``q_m`` and the velocity
         products (``q'^2``, ``q' u'``, ``q'^2 u``) are replaced by their tangents at
         ``(q'_m, u'_m, u_m)``; in ``q'' G1 u`` the displacement is frozen at ``u_m``.
+        Full-vector expressions ``X`` enter the free rows as ``X[:n]`` and the q row as
+        ``S^T X``; the stiffness-proportional damping and ``K`` only enter the free rows
+        (``S^T K = 0``: rigid motion does no strain work).
 
         Returns ``(Mb, Db, Kb, c)``; shapes ``(ndof, ndof)`` x3 and ``(ndof,)``.
         """
         p = self.params
         n = self.n_elastic
-        du, dq, u, _ = self.split(x_m)
         M, K, G1, G2, S, S2 = cfg.M, cfg.K, cfg.G1, cfg.G2, cfg.S, cfg.S2
-        uf = np.append(u, 0.0)
-        duf = np.append(du, 0.0)
-        MS = M @ S
-        MS2 = M @ S2
-        G1u = G1 @ uf
-        G1du = G1 @ duf
-        G2u = G2 @ uf
-        # inertia ~ M S q'' + M u'' + G1 u_m q'' + h_v q' + Hdu u' + Hu u + c_full
-        h_v = 2.0 * dq * MS2 + 2.0 * G1du + 2.0 * dq * G2u
-        Hdu = 2.0 * dq * G1
-        Hu = dq * dq * G2
-        c_full = -dq * dq * MS2 - 2.0 * dq * G1du - 2.0 * dq * dq * G2u
-        D_rows = Hdu + p.alpha * M        # u' part, shared by both row kinds
-        Mb = np.empty((n + 1, n + 1))
-        Db = np.empty((n + 1, n + 1))
+        dq = x_m[n]
+        V = self._frozen_vectors
+        V[:, 0] = S
+        V[:, 1] = S2
+        V[:n, 2] = x_m[:n]               # u'_m (the zeroed coordinate stays 0)
+        V[:n, 3] = x_m[n + 1: 2 * n + 1]  # u_m
+        MV = M @ V[:, :2]                # M S, M S2
+        G1V = G1 @ V[:, 2:]              # G1 u'_m, G1 u_m
+        G2u = G2 @ V[:, 3]
+        MS = MV[:, 0]
+        # inertia ~ M S q'' + M u'' + G1 u_m q'' + h_v q' + (2 q' G1) u' + (q'^2 G2) u + c_full
+        h_v = 2.0 * (dq * MV[:, 1] + G1V[:, 0] + dq * G2u)
+        c_full = -dq * (dq * MV[:, 1] + 2.0 * G1V[:, 0] + 2.0 * dq * G2u)
+        R = self._row_op                 # [I_n 0; S^T]: full rows -> (free rows, q row)
+        R[n] = S
+        cols = self._cols_work           # (n_full, 2n + 3): [M | 2q'G1 + aM | q'^2 G2 | ...]
+        cols[:, :n] = M[:, :n]
+        cols[:, n] = MS + G1V[:, 1]
+        cols[:, n + 1: 2 * n + 1] = (2.0 * dq) * G1[:, :n] + p.alpha * M[:, :n]
+        cols[:, 2 * n + 1] = h_v
+        cols[:, 2 * n + 2:3 * n + 2] = (dq * dq) * G2[:, :n]
+        cols[:, 3 * n + 2] = c_full
+        out = R @ cols
+        Mb = out[:, : n + 1]
+        Db = out[:, n + 1: 2 * n + 2].copy()
         Kb = np.zeros((n + 1, n + 1))
-        Mb[:n, :n] = M[:n, :n]
-        Mb[:n, n] = MS[:n] + G1u[:n]
-        Mb[n, :n] = MS[:n]
-        Mb[n, n] = S @ MS + S @ G1u + p.J_m
-        Db[:n, :n] = D_rows[:n, :n] + p.beta * K[:n, :n]
-        Db[:n, n] = h_v[:n]
-        Db[n, :n] = S @ D_rows[:, :n]
-        Db[n, n] = S @ h_v
-        Kb[:n, :n] = Hu[:n, :n] + K[:n, :n]
-        Kb[n, :n] = S @ Hu[:, :n]
-        c = np.empty(n + 1)
-        c[:n] = c_full[:n]
-        c[n] = S @ c_full
-        return Mb, Db, Kb, c
+        Kb[:, :n] = out[:, 2 * n + 2: 3 * n + 2]
+        Db[:n, :n] += p.beta * K[:n, :n]
+        Kb[:n, :n] += K[:n, :n]
+        Mb[n, n] += p.J_m
+        return Mb, Db, Kb, out[:, 3 * n + 2].copy()
 
     # ------------------------------------------------------------------ outputs
     def u_local(self, x: np.ndarray, name: str = "u10") -> float:

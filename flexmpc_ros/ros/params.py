@@ -73,9 +73,9 @@ def _default(f: dataclasses.Field):
     raise TypeError(f"config field {f.name} has no default")
 
 
-def describe(f: dataclasses.Field, kind: str, read_only: bool, name: str) -> ParameterDescriptor:
-    """The ParameterDescriptor of one config field (description, type, range, read-only)."""
-    md = f.metadata or {}
+def describe(md, kind: str, read_only: bool, name: str) -> ParameterDescriptor:
+    """The ParameterDescriptor of one config field from its metadata (doc, unit, min, max)."""
+    md = md or {}
     doc = md.get("doc", "")
     unit = md.get("unit", "")
     text = f"{doc} [{unit}]" if unit else doc
@@ -119,6 +119,11 @@ class ConfigParameters:
     check : callable, optional
         ``check(config)`` raising ``ValueError`` for a combination the dataclass itself accepts
         but this node cannot use (e.g. a period that does not match the loop).
+    only : iterable of str, optional
+        Declare only these fields (the others keep their defaults in the built object).
+    docs : dict, optional
+        ``{field: {"doc", "unit", "min", "max"}}`` for fields whose dataclass carries no
+        metadata.
 
     Attributes
     ----------
@@ -140,12 +145,23 @@ class ConfigParameters:
         defaults=None,
         read_only: Iterable[str] | bool = (),
         check: Callable[[Any], None] | None = None,
+        only: Iterable[str] | None = None,
+        docs: dict[str, dict] | None = None,
     ):
         self._node = node
         self._cls = cls
         self._prefix = prefix
         self._check = check
-        self._fields = {f.name: f for f in dataclasses.fields(cls)}
+        all_fields = {f.name: f for f in dataclasses.fields(cls)}
+        if only is not None:
+            only = tuple(only)
+            missing = [n for n in only if n not in all_fields]
+            if missing:
+                raise ValueError(f"{cls.__name__} has no fields {missing}")
+            self._fields = {n: all_fields[n] for n in only}
+        else:
+            self._fields = all_fields
+        self._docs = docs or {}
         ro_all = read_only is True
         ro = set(self._fields) if ro_all else set(read_only or ())
         unknown = ro - set(self._fields)
@@ -160,8 +176,10 @@ class ConfigParameters:
             self._kinds[name] = kind
             pname = prefix + name
             self._names[pname] = name
-            node.declare_parameter(pname, value, describe(f, kind, name in ro, pname))
+            md = f.metadata if f.metadata else self._docs.get(name, {})
+            node.declare_parameter(pname, value, describe(md, kind, name in ro, pname))
         values = {name: node.get_parameter(prefix + name).value for name in self._fields}
+        self._base = defaults
         try:
             self.config = self._build(values)
         except (ValueError, TypeError) as exc:
@@ -177,7 +195,10 @@ class ConfigParameters:
         return tuple(self._names)
 
     def _build(self, values: dict):
-        cfg = self._cls(**values)
+        if self._base is not None and len(self._fields) < len(dataclasses.fields(self._cls)):
+            cfg = dataclasses.replace(self._base, **values)
+        else:
+            cfg = self._cls(**values)
         if self._check is not None:
             self._check(cfg)
         return cfg
@@ -268,3 +289,193 @@ def ros_value_text(value) -> str:
         # quoted so that ROS keeps it a string even if it looks like a number or bool
         return "'" + value.replace("'", "''") + "'"
     return str(value)
+
+
+# ---------------------------------------------------------------------- the scenario
+#: Descriptions of the scalar fields of :class:`flexmpc_ros.sim.closedloop.Scenario` (which
+#: carries no field metadata), as ROS parameters.
+SCENARIO_DOCS: dict[str, dict] = {
+    "step_rad": {"doc": "reference step of the crank from q0", "unit": "rad",
+                 "min": -6.3, "max": 6.3},
+    "duration_s": {"doc": "simulated duration of the run", "unit": "s", "min": 1e-3,
+                   "max": 1e6},
+    "control_dt_s": {"doc": "control period Ts (a multiple of the 1 ms plant period); "
+                     "measurements are published, and commands expected, every Ts",
+                     "unit": "s", "min": 1e-3, "max": 1.0},
+    "q0_rad": {"doc": "initial crank angle and linearization point of the controller's model",
+               "unit": "rad", "min": -6.3, "max": 6.3},
+    "torque_noise_std_nm": {"doc": "white noise added to the applied torque", "unit": "N m",
+                            "min": 0.0, "max": 1e3},
+    "noise_q_std_rad": {"doc": "encoder white noise on the measured q", "unit": "rad",
+                        "min": 0.0, "max": 1.0},
+    "noise_u10_std_m": {"doc": "white noise on the measured u10_local", "unit": "m",
+                        "min": 0.0, "max": 1.0},
+    "tau_max_nm": {"doc": "actuator torque limit |tau| <= tau_max (controllers are capped to "
+                   "it)", "unit": "N m", "min": 0.0, "max": 1e4},
+    "seed": {"doc": "seed of the plant's noise generators", "unit": "", "min": 0,
+             "max": 2**31 - 1},
+}
+
+
+def _perturbations_class():
+    from ..params import PERTURBABLE
+
+    names = tuple(PERTURBABLE) + ("torque_gain",)
+
+    def post_init(self):
+        for n in names:
+            v = getattr(self, n)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                math.isfinite(v) and v > 0
+            ):
+                raise ValueError(f"Perturbations.{n} must be a positive factor, got {v!r}")
+
+    cls = dataclasses.make_dataclass(
+        "Perturbations",
+        [
+            (
+                n,
+                float,
+                dataclasses.field(default=1.0, metadata={
+                    "doc": f"factor on the true plant's {n} (the controllers keep the nominal "
+                    "model)" if n != "torque_gain" else "factor on the applied torque "
+                    "(actuator gain error)",
+                    "unit": "", "min": 1e-3, "max": 1e3}),
+            )
+            for n in names
+        ],
+        frozen=True,
+        namespace={"__post_init__": post_init,
+                   "__doc__": "Factors on the true plant's parameters (1: nominal)."},
+    )
+    cls.__module__ = __name__
+    return cls
+
+
+Perturbations = _perturbations_class()
+
+
+def perturbations_of(p) -> tuple[tuple[str, float], ...]:
+    """``Scenario.perturb`` from a :data:`Perturbations` (factors equal to 1 left out)."""
+    return tuple((f.name, float(getattr(p, f.name))) for f in dataclasses.fields(p)
+                 if getattr(p, f.name) != 1.0)
+
+
+class ScenarioParameters:
+    """The scenario a node needs, declared as ROS parameters, and the Scenario built from them.
+
+    Parameters
+    ----------
+    node : Node
+    controller : {"mpc", "pid", "none"}
+        Which blocks ``build_blocks`` creates for this node.
+    scalars : iterable of str
+        Scalar Scenario fields this node uses (no prefix: ``control_dt_s``, ``q0_rad`` ...).
+    model : bool
+        Declare ``model.*`` (PlantParams, the nominal mechanism).
+    perturb : bool
+        Declare ``perturb.*`` (the true plant's factors; plant node only).
+    observer, mpc, pid : bool
+        Declare ``observer.*`` (ObserverConfig), ``mpc.*`` (MpcConfig), ``pid.*`` (PidConfig).
+
+    All scenario parameters are read-only at run time except the MPC's weights, limits and
+    solver settings (``MpcController.update_*``) and the PID's gains and clamps.
+    """
+
+    def __init__(self, node: Node, controller: str, scalars: Iterable[str], *,
+                 model: bool = True, perturb: bool = False, observer: bool = False,
+                 mpc: bool = False, pid: bool = False):
+        from ..control.mpc import LIMIT_FIELDS, SOLVER_FIELDS, WEIGHT_FIELDS, MpcConfig
+        from ..control.observer import ObserverConfig
+        from ..control.pid import PidConfig
+        from ..params import PlantParams
+        from ..sim import closedloop
+        from ..sim.closedloop import Scenario
+
+        self.controller = controller
+        scalars = tuple(scalars)
+        self.scalar = ConfigParameters(node, Scenario, "", read_only=True, only=scalars,
+                                       docs=SCENARIO_DOCS, defaults=Scenario(controller=controller))
+        dt = self.scalar.config.control_dt_s
+        self.model = ConfigParameters(node, PlantParams, "model.", read_only=True) \
+            if model else None
+        self.perturb = ConfigParameters(node, Perturbations, "perturb.", read_only=True) \
+            if perturb else None
+        self.observer = ConfigParameters(
+            node, ObserverConfig, "observer.", read_only=True,
+            defaults=closedloop.default_observer_config(dt)) if observer else None
+        mpc_runtime = set(WEIGHT_FIELDS) | set(LIMIT_FIELDS) | set(SOLVER_FIELDS)
+        self.mpc = ConfigParameters(
+            node, MpcConfig, "mpc.",
+            read_only=[f.name for f in dataclasses.fields(MpcConfig) if f.name not in mpc_runtime],
+            defaults=closedloop.default_mpc_config(dt)) if mpc else None
+        self.pid = ConfigParameters(node, PidConfig, "pid.",
+                                    defaults=closedloop.default_pid_config()) if pid else None
+        self.scenario = self.build()
+
+    def build(self):
+        """The Scenario of the current parameter values (``ValueError`` if inconsistent)."""
+        sc = dataclasses.replace(self.scalar.config, controller=self.controller)
+        kw = {}
+        if self.model is not None:
+            kw["model"] = self.model.config
+        if self.perturb is not None:
+            kw["perturb"] = perturbations_of(self.perturb.config)
+        if self.observer is not None:
+            kw["observer"] = self.observer.config
+        if self.mpc is not None:
+            kw["mpc"] = self.mpc.config
+        if self.pid is not None:
+            kw["pid"] = self.pid.config
+        return dataclasses.replace(sc, **kw)
+
+
+def scenario_parameter_values(scenario, node: str) -> dict[str, Any]:
+    """The scenario's values as the parameters ``node`` declares (used by the launcher).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    node : {"plant", "observer", "controller", "pid"}
+    """
+    out: dict[str, Any] = {}
+    for name in NODE_SCALARS[node]:
+        out[name] = getattr(scenario, name)
+    groups = NODE_GROUPS[node]
+    if "model" in groups:
+        for f in dataclasses.fields(scenario.model):
+            out["model." + f.name] = getattr(scenario.model, f.name)
+    if "perturb" in groups:
+        factors = dict(scenario.perturb)
+        for f in dataclasses.fields(Perturbations):
+            out["perturb." + f.name] = float(factors.get(f.name, 1.0))
+    if "observer" in groups:
+        cfg = scenario.observer_config()
+        for f in dataclasses.fields(cfg):
+            out["observer." + f.name] = getattr(cfg, f.name)
+    if "mpc" in groups:
+        cfg = scenario.mpc or scenario.mpc_config()
+        for f in dataclasses.fields(cfg):
+            out["mpc." + f.name] = getattr(cfg, f.name)
+    if "pid" in groups:
+        cfg = scenario.pid or scenario.pid_config()
+        for f in dataclasses.fields(cfg):
+            out["pid." + f.name] = getattr(cfg, f.name)
+    return out
+
+
+#: Scalar Scenario fields each node declares.
+NODE_SCALARS: dict[str, tuple[str, ...]] = {
+    "plant": ("duration_s", "control_dt_s", "q0_rad", "torque_noise_std_nm", "noise_q_std_rad",
+              "noise_u10_std_m", "tau_max_nm", "seed"),
+    "observer": ("control_dt_s", "q0_rad"),
+    "controller": ("control_dt_s", "q0_rad", "tau_max_nm"),
+    "pid": ("control_dt_s", "tau_max_nm"),
+}
+#: Parameter groups each node declares.
+NODE_GROUPS: dict[str, tuple[str, ...]] = {
+    "plant": ("model", "perturb"),
+    "observer": ("model", "observer"),
+    "controller": ("model", "observer", "mpc"),
+    "pid": ("pid",),
+}
