@@ -133,6 +133,11 @@ def _validate(obj) -> None:
 
 #: Choices of :attr:`MpcConfig.qp_variables`.
 QP_VARIABLES = ("levels", "moves", "whitened")
+#: Choices of :attr:`MpcConfig.terminal_cost`.
+TERMINAL_COSTS = ("none", "lqr")
+#: Regularization of the terminal LQ state weight, relative to its largest diagonal entry in
+#: the balanced coordinates of A (so that it is tiny for every state whatever its unit).
+TERMINAL_STATE_REG = 1e-9
 
 
 @dataclass(frozen=True)
@@ -196,6 +201,17 @@ class MpcConfig:
     warm_start: bool = _f(True, "warm-start OSQP from its previous solution")
     qp_variables: str = _f("levels", "the solver's variables: 'levels' (the torques "
                            "tau(k..k+hc-1)), 'moves' (dtau) or 'whitened' (R dtau, 2H = R^T R)")
+    terminal_cost: str = _f("lqr", "terminal cost on the predicted plant state x(k+hp): "
+                            "'lqr' (the infinite-horizon LQ cost-to-go of the stage cost, from "
+                            "the DARE) or 'none'")
+    terminal_scale: float = _f(1.0, "factor on the terminal weight (1: the LQ cost-to-go)", "",
+                               0.0, 1e6)
+    terminal_r: float = _f(1.0e-3, "torque weight r of the terminal LQ problem, on tau^2 "
+                           "(w_tau is added to it); larger: a gentler assumed tail",
+                           "1/(N m)^2", 0.0, 1e15, lo_open=True)
+    n_plant_states: int = _f(0, "number of leading plant states that get the terminal cost "
+                             "(0: every state whose name does not start with 'd_', i.e. all but "
+                             "the observer's disturbance states)", "", 0, 10**6)
     q_output: str = _f("q", "name of the crank-angle output of the prediction model")
     u10_output: str = _f("u10_local", "name of the mid-span deflection output")
 
@@ -207,6 +223,11 @@ class MpcConfig:
             raise ValueError(
                 f"MpcConfig.q_min_rad must be < q_max_rad = {self.q_max_rad} rad, "
                 f"got {self.q_min_rad}"
+            )
+        if self.terminal_cost not in TERMINAL_COSTS:
+            raise ValueError(
+                f"MpcConfig.terminal_cost must be one of {TERMINAL_COSTS}, "
+                f"got {self.terminal_cost!r}"
             )
         if self.qp_variables not in QP_VARIABLES:
             raise ValueError(
@@ -220,7 +241,7 @@ class MpcConfig:
 
 #: Config fields :meth:`MpcController.update_weights` may change.
 WEIGHT_FIELDS = ("w_q", "w_u10", "w_dtau", "w_tau", "soft_q_l1", "soft_q_l2", "soft_u10_l1",
-                 "soft_u10_l2")
+                 "soft_u10_l2", "terminal_scale", "terminal_r")
 #: Config fields :meth:`MpcController.update_limits` may change.
 LIMIT_FIELDS = ("tau_max_nm", "dtau_max_nm", "q_min_rad", "q_max_rad", "u10_max_m")
 #: Config fields :meth:`MpcController.update_solver_settings` may change, with OSQP's names.
@@ -291,6 +312,8 @@ def _prediction_matrices(Ad, Bd, Cd, Dd, hp: int, hc: int):
         ``Y[..., nz+1:]`` is :math:`\Theta`).
     T : ndarray, shape ``(hp, nz + 1 + hc)``
         :math:`\tau(k+i) = T_i [z; \tau(k-1); \Delta\mathcal U]`, ``i = 0..hp-1``.
+    X : ndarray, shape ``(nz, nz + 1 + hc)``
+        The terminal state :math:`\hat z(k+H_p) = X [z; \tau(k-1); \Delta\mathcal U]`.
     """
     nz = Ad.shape[0]
     nv = nz + 1 + hc
@@ -304,7 +327,134 @@ def _prediction_matrices(Ad, Bd, Cd, Dd, hp: int, hc: int):
     for i in range(hp):
         S = Ad @ S + Bd @ T[i: i + 1]
         Y[i] = Cd @ S + Dd @ T[i + 1: i + 2]
-    return Y, T[:hp]
+    return Y, T[:hp], S
+
+
+def plant_state_indices(sys: LinearSystem, n_plant_states: int = 0) -> np.ndarray:
+    """Indices of the plant states of a (possibly disturbance-augmented) prediction model.
+
+    Parameters
+    ----------
+    sys : LinearSystem
+    n_plant_states : int
+        ``> 0``: the first ``n_plant_states`` states. ``0``: every state whose name does not
+        start with ``"d_"`` (the observer appends its disturbance states as ``d_<name>``).
+
+    Returns
+    -------
+    ndarray of int, shape ``(n_plant,)``
+    """
+    n = sys.nstates
+    if n_plant_states > 0:
+        if n_plant_states > n:
+            raise ValueError(f"n_plant_states must be <= nstates = {n}, got {n_plant_states}")
+        return np.arange(n_plant_states)
+    idx = np.array([i for i, name in enumerate(sys.state_names) if not name.startswith("d_")],
+                   dtype=int)
+    if idx.size == 0:
+        raise ValueError(f"no plant state (every state name starts with 'd_'): {sys.state_names}")
+    return idx
+
+
+def rest_state(A, c, tol: float = 1e-9) -> np.ndarray:
+    r"""Least-norm rest state with unit output: :math:`x = A x`, :math:`c x = 1`.
+
+    The rest states are the null space of :math:`A - I`, found by an SVD of the *balanced*
+    matrix :math:`D^{-1} (A - I) D` (``scipy.linalg.matrix_balance``; the plant's model mixes
+    metres, radians and their rates, which hides the gap between zero and the small singular
+    values of the elastic modes in the unbalanced matrix). Within that null space (orthonormal
+    basis :math:`N` in the original coordinates) the least-norm :math:`x = N lpha` with
+    :math:`c N lpha = 1` is returned; the rest state at a reference ``r`` is ``r`` times it.
+
+    Parameters
+    ----------
+    A : ndarray, shape ``(n, n)``
+        Discrete state matrix.
+    c : ndarray, shape ``(n,)``
+        Output row (the crank angle's row of ``C``).
+    tol : float
+        Singular values below ``tol`` times the largest (balanced) count as zero.
+
+    Returns
+    -------
+    ndarray, shape ``(n,)``
+
+    Raises
+    ------
+    ValueError
+        If no rest state moves the output (no eigenvalue 1 whose eigenvector ``c`` sees).
+    """
+    n = A.shape[0]
+    Ab, (d, _perm) = scipy.linalg.matrix_balance(A, permute=False, separate=True)
+    _, sv, vt = np.linalg.svd(Ab - np.eye(n))
+    rank = int(np.sum(sv > tol * max(float(sv[0]), 1e-300)))
+    if rank == n:
+        raise ValueError("the model has no rest state (A - I is regular): a terminal cost "
+                         "around the reference needs an integrating output")
+    N, _ = np.linalg.qr(d[:, None] * vt[rank:].T)         # back to x = D w, orthonormal
+    cn = np.asarray(c, dtype=float) @ N
+    nrm2 = float(cn @ cn)
+    if not nrm2 > (1e-12 * np.linalg.norm(c)) ** 2:
+        raise ValueError("no rest state of the model moves the reference output")
+    return N @ (cn / nrm2)
+
+
+def terminal_lqr_weight(A, B, Cw, W, r: float, reg: float = TERMINAL_STATE_REG):
+    r"""Terminal weight of the infinite-horizon LQ tail: :math:`P - C_w^T W C_w`.
+
+    :math:`P` solves the control DARE
+
+    .. math::
+        P = A^T P A - A^T P B (r + B^T P B)^{-1} B^T P A + Q,\qquad
+        Q = C_w^T W C_w + \epsilon\,ar q\,D^{-2},
+
+    with :math:`D` the balancing scaling of ``A`` (``scipy.linalg.matrix_balance``),
+    :math:`ar q` the largest diagonal entry of :math:`D C_w^T W C_w D` and
+    :math:`\epsilon` = ``reg`` (the tiny regularization makes :math:`Q > 0` in balanced units,
+    so the DARE is solvable whatever the model's detectability). It is solved by duality with
+    :func:`flexmpc_ros.control.observer.solve_filter_riccati` (``A^T``, ``B^T``), which scales
+    the badly conditioned plant model first. :math:`x^T P x` is the LQ cost-to-go from
+    :math:`x`, *including* the stage cost of :math:`x` itself; the MPC's sum already counts the
+    stage cost of the last predicted state, so the terminal weight is
+    :math:`P - C_w^T W C_w = (A - BK)^T P (A - BK) + K^T r K + \epsilonar q D^{-2} \succeq 0`.
+
+    Parameters
+    ----------
+    A : ndarray, shape ``(n, n)``
+    B : ndarray, shape ``(n, 1)``
+    Cw : ndarray, shape ``(p, n)``
+        Weighted outputs (``q`` and ``u10_local`` rows).
+    W : ndarray, shape ``(p,)``
+        Output weights.
+    r : float
+        Input weight (> 0).
+    reg : float
+        Relative regularization :math:`\epsilon`.
+
+    Returns
+    -------
+    Pf : ndarray, shape ``(n, n)``
+        Symmetric positive semi-definite terminal weight.
+    P : ndarray, shape ``(n, n)``
+        The DARE solution.
+    """
+    from flexmpc_ros.control.observer import solve_filter_riccati
+
+    Q0 = Cw.T @ (np.asarray(W, dtype=float)[:, None] * Cw)
+    _, (d, _perm) = scipy.linalg.matrix_balance(A, permute=False, separate=True)
+    qbar = float(np.max(np.diag(Q0) * d * d))
+    if not qbar > 0.0:
+        qbar = 1.0
+    Q = Q0 + np.diag(reg * qbar / (d * d))
+    try:
+        P, _method = solve_filter_riccati(A.T, B.T, Q, np.array([[float(r)]]))
+    except ValueError as exc:
+        raise ValueError(f"terminal_cost='lqr': the control Riccati equation has no "
+                         f"solution ({exc})") from None
+    P = 0.5 * (P + P.T)
+    Pf = P - Q0
+    Pf = 0.5 * (Pf + Pf.T)
+    return Pf, P
 
 
 class MpcController:
@@ -437,14 +587,28 @@ class MpcController:
         else:
             nz = n
             Ad, Bd, Cd, Dd = sys.A, sys.B, sys.C, sys.D
-        Y, T = _prediction_matrices(Ad, Bd, Cd, Dd, hp, hc)
+        Y, T, X = _prediction_matrices(Ad, Bd, Cd, Dd, hp, hc)
         if cfg.delay_steps == 1:
             # the augmented state tau_app(k) equals tau(k-1): fold its column into tau_prev's
             Y[..., nz] += Y[..., n]
             T[:, nz] += T[:, n]
+            X[:, nz] += X[:, n]
             Y = np.delete(Y, n, axis=-1)
             T = np.delete(T, n, axis=1)
+            X = np.delete(X, n, axis=1)
         ns = n + 1
+        self._terminal = None
+        if cfg.terminal_cost == "lqr":
+            ip = plant_state_indices(sys, cfg.n_plant_states)
+            Ap, Bp = sys.A[np.ix_(ip, ip)], sys.B[ip]
+            Cw = sys.C[np.ix_([self._iq, self._iu], ip)]
+            if np.any(sys.D[[self._iq, self._iu]] != 0.0):
+                raise ValueError("terminal_cost='lqr' needs D = 0 on the outputs "
+                                 f"{cfg.q_output!r} and {cfg.u10_output!r}")
+            x_ref = rest_state(Ap, Cw[0])
+            # plant part of the terminal state x(k+hp) = Xs s + Xu dU, its rest state x_ref r
+            self._terminal = dict(Ap=Ap, Bp=Bp, Cw=Cw, x_ref=x_ref, Xs=X[ip, :ns],
+                                  Xu=X[ip, ns:], key=None, Pf=None, P=None)
         self._ns = ns
         self._Fy = np.ascontiguousarray(Y[..., :ns].reshape(hp * self._np, ns))
         self._Ty = np.ascontiguousarray(Y[..., ns:].reshape(hp * self._np, hc))
@@ -468,6 +632,23 @@ class MpcController:
              + cfg.w_dtau * np.eye(hc))
         G = cfg.w_q * Tq.T @ self._Fq + cfg.w_u10 * Tu.T @ self._Fu + cfg.w_tau * Tt.T @ self._Ft
         g_r = -cfg.w_q * Tq.sum(axis=0)
+        term = self._terminal
+        if term is not None:
+            # (x_N - x_ref r)^T Pf (x_N - x_ref r), x_N = Xs s + Xu dU: constant in H, linear
+            # in s and r in the gradient (the same per-step product as without it)
+            key = (cfg.w_q, cfg.w_u10, cfg.w_tau, cfg.terminal_r)
+            if term["key"] != key:
+                Pf, P = terminal_lqr_weight(term["Ap"], term["Bp"], term["Cw"],
+                                            np.array([cfg.w_q, cfg.w_u10]),
+                                            cfg.terminal_r + cfg.w_tau)
+                Pf.setflags(write=False)
+                P.setflags(write=False)
+                term.update(key=key, Pf=Pf, P=P)
+            XuP = cfg.terminal_scale * (term["Xu"].T @ term["Pf"])
+            H = H + XuP @ term["Xu"]
+            H = 0.5 * (H + H.T)
+            G = G + XuP @ term["Xs"]
+            g_r = g_r - XuP @ term["x_ref"]
         self._H = H
         # normalize the cost (largest Hessian diagonal 1): tolerances then mean the same
         # whatever the overall scale of the weights; the minimizer is unchanged

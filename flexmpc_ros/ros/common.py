@@ -369,3 +369,64 @@ def run_node(factory: Callable[[], FlexNode], args: list[str] | None = None) -> 
 
 def _prog() -> str:
     return os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "flexmpc node"
+
+
+# ---------------------------------------------------------------------- shared inputs
+class ReferenceInput:
+    """The ``/flexmpc/reference`` subscription of a controller (transient local, keep last 1).
+
+    A reference is accepted when its names are ``[crank]`` and it has one finite position;
+    anything else is refused and counted (the previous reference stays in force).
+
+    Attributes
+    ----------
+    q_ref_rad : float or None
+        The reference in force (None until one arrived).
+    n_received, n_refused : int
+    """
+
+    def __init__(self, node: Node, on_new: Callable[[], None] | None = None):
+        from sensor_msgs.msg import JointState
+
+        self.q_ref_rad: float | None = None
+        self.n_received = 0
+        self.n_refused = 0
+        self._on_new = on_new
+        self.sub = node.create_subscription(
+            JointState, T.REFERENCE, self._on_msg, qos(T.REFERENCE),
+            qos_overriding_options=QOS_OVERRIDES(),
+        )
+
+    def _on_msg(self, msg) -> None:
+        self.n_received += 1
+        if tuple(msg.name) != T.COMMAND_NAMES or len(msg.position) != 1 or not math.isfinite(
+            msg.position[0]
+        ):
+            self.n_refused += 1
+            return
+        self.q_ref_rad = float(msg.position[0])
+        if self._on_new is not None:
+            self._on_new()
+
+
+def state_from_estimate(position, velocity, n_elastic: int) -> np.ndarray:
+    """The observer's augmented ``x_hat`` from a ``/flexmpc/state_estimate`` message.
+
+    Inverse of :func:`flexmpc_ros.recording.content.state_estimate`: the message holds
+    ``position = [q_enc, q, u(n_el), d...]`` and ``velocity = [dq_enc, dq, du(n_el), 0...]``;
+    the state is ``[du(n_el), dq, u(n_el), q, d...]``.
+
+    Parameters
+    ----------
+    position, velocity : array, shape ``(2 + n_elastic + n_d,)``
+    n_elastic : int
+
+    Returns
+    -------
+    ndarray, shape ``(2 * n_elastic + 2 + n_d,)``
+    """
+    pos = np.asarray(position, dtype=float)
+    vel = np.asarray(velocity, dtype=float)
+    ne = int(n_elastic)
+    d = pos[2 + ne:]
+    return np.concatenate([vel[2:2 + ne], vel[1:2], pos[2:2 + ne], pos[1:2], d])

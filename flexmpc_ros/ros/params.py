@@ -233,9 +233,8 @@ class ConfigParameters:
             old = self.config
             self.config = cfg
             changed = [n for n in self._fields if getattr(old, n) != getattr(cfg, n)]
-            self._node.get_logger().info(
-                f"{self._prefix or 'parameters'}: applied change of {', '.join(changed) or 'nothing'}"
-            )
+            what = ", ".join(changed) or "nothing"
+            self._node.get_logger().info(f"{self._prefix or 'parameters'}: applied {what}")
         return cfg
 
 

@@ -1,0 +1,135 @@
+"""flexmpc bench: the performance figures of spec/benchmarks.md, measured in one run."""
+from __future__ import annotations
+
+import platform
+import sys
+import time
+
+import numpy as np
+
+from flexmpc_ros.commands._common import emit_json
+
+HELP = "measure plant speed and accuracy and the control step time (one run, medians)"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--accuracy-horizon", type=float, default=0.5, metavar="S",
+                   help="simulated time compared against the reference integration [s] "
+                        "(the reference is slow: ~1 min per simulated second)")
+    p.add_argument("--repeats", type=int, default=3, help="timing repeats (median reported)")
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def s0_torque_profile():
+    """Torque applied by the MPC in scenario S0 (in-process), and the run itself."""
+    from flexmpc_ros.sim.closedloop import Scenario, simulate
+
+    res = simulate(Scenario())
+    return res.tau_nm[:-1].copy(), res
+
+
+def plant_speed(taus: np.ndarray, repeats: int) -> dict:
+    from flexmpc_ros.model.plant import PlantEmulator
+
+    walls = []
+    for _ in range(repeats):
+        plant = PlantEmulator()
+        t0 = time.perf_counter()
+        for tau in taus:
+            plant.step(float(tau), 1e-3)
+        walls.append(time.perf_counter() - t0)
+    sim_s = len(taus) * 1e-3
+    med = float(np.median(walls))
+    return {"plant_realtime_factor": sim_s / med, "plant_wall_s_median": med,
+            "plant_wall_s_all": walls, "plant_sim_s": sim_s,
+            "plant_step_us_median": med / len(taus) * 1e6}
+
+
+def plant_accuracy(taus: np.ndarray, horizon_s: float) -> dict:
+    from flexmpc_ros.model.erls import ErlsModel
+    from flexmpc_ros.model.integrator import reference_integrate
+    from flexmpc_ros.model.plant import PlantEmulator
+
+    n = int(round(horizon_s / 1e-3))
+    taus = taus[:n]
+    plant = PlantEmulator()
+    ys = [plant.true_outputs()]
+    for tau in taus:
+        plant.step(float(tau), 1e-3)
+        ys.append(plant.true_outputs())
+    ys = np.array(ys)
+    model = ErlsModel()
+    t0 = time.perf_counter()
+    ref = reference_integrate(model, np.zeros(model.nstates), taus, 1e-3)
+    t_ref = time.perf_counter() - t0
+    yr = np.array([model.outputs(x) for x in ref])
+    return {
+        "plant_error_q_rad": float(np.max(np.abs(ys[:, 0] - yr[:, 0]))),
+        "plant_error_u10_rel": float(np.max(np.abs(ys[:, 1] - yr[:, 1]))
+                                     / np.max(np.abs(yr[:, 1]))),
+        "accuracy_horizon_s": n * 1e-3,
+        "reference": "scipy Radau IIA on the exact f, rtol 1e-10, atol 1e-12, restarted each 1 ms",
+        "reference_wall_s": t_ref,
+    }
+
+
+def control_step_times(repeats: int) -> dict:
+    """Observer update + QP + bookkeeping per period in the S0 loop (``ControlLoop.command``)."""
+    from flexmpc_ros.model.plant import PlantEmulator
+    from flexmpc_ros.sim.closedloop import ControlLoop, Scenario, build_blocks
+
+    samples = []
+    qp = []
+    for _ in range(repeats):
+        sc = Scenario()
+        blocks = build_blocks(sc)
+        plant: PlantEmulator = blocks.plant
+        loop = ControlLoop(blocks)
+        for _k in range(sc.n_plant_steps):
+            y = plant.measure()
+            t0 = time.perf_counter()
+            u = loop.command(y, sc.q_ref_rad)
+            samples.append(time.perf_counter() - t0)
+            qp.append(loop.last_mpc.solve_time_s)
+            plant.step(u, 1e-3)
+    s = np.array(samples) * 1e6
+    q = np.array(qp) * 1e6
+    return {"control_step_median_us": float(np.median(s)),
+            "control_step_p99_us": float(np.percentile(s, 99)),
+            "control_step_max_us": float(np.max(s)),
+            "qp_solve_median_us": float(np.median(q)), "qp_solve_p99_us": float(np.percentile(q, 99)),
+            "control_steps_timed": int(s.size)}
+
+
+def run(args) -> int:
+    if args.accuracy_horizon <= 0 or args.repeats < 1:
+        print("flexmpc bench: error: --accuracy-horizon must be > 0 and --repeats >= 1",
+              file=sys.stderr)
+        return 2
+    out = {"machine": {"python": platform.python_version(), "platform": platform.platform(),
+                       "cpus": __import__("os").cpu_count()}}
+    _log("S0 torque profile (in-process MPC run) ...")
+    taus, _ = s0_torque_profile()
+    _log("plant speed ...")
+    out.update(plant_speed(taus, args.repeats))
+    _log("control step ...")
+    out.update(control_step_times(args.repeats))
+    _log(f"plant accuracy against the reference over {args.accuracy_horizon} s (slow) ...")
+    out.update(plant_accuracy(taus, args.accuracy_horizon))
+    targets = {"plant_realtime_factor": (">=", 20.0), "plant_error_q_rad": ("<=", 1e-6),
+               "plant_error_u10_rel": ("<=", 0.01), "control_step_median_us": ("<=", 60.0),
+               "control_step_p99_us": ("<=", 250.0)}
+    out["targets"] = {k: {"op": op, "value": v,
+                          "met": bool(out[k] >= v if op == ">=" else out[k] <= v)}
+                      for k, (op, v) in targets.items()}
+    if args.json:
+        emit_json(out)
+    else:
+        for k, t in out["targets"].items():
+            print(f"{k:28s} {out[k]:12.4g}   target {t['op']} {t['value']:g}   "
+                  f"{'met' if t['met'] else 'NOT met'}")
+    return 0

@@ -1,0 +1,287 @@
+"""observer_node: the Kalman observer on the ROS 2 graph.
+
+Runs the :class:`~flexmpc_ros.control.observer.KalmanObserver` that ``build_blocks`` creates for
+the scenario (the nominal model linearized at ``q0_rad``, discretized at ``control_dt_s``,
+reset to rest at q0). For every measurement ``y_k`` it steps
+``observer.step(y_k, u_{k-1-d})`` and publishes the estimate with the measurement's stamp.
+
+- subscribes ``/flexmpc/measurement`` and ``/flexmpc/torque_command`` (the commands, kept by
+  stamp: the command stamped ``t_j`` is the torque that answered ``y_j``);
+- publishes ``/flexmpc/state_estimate`` (:func:`flexmpc_ros.recording.content.state_estimate`)
+  and ``/diagnostics``.
+
+Input of the prediction: the command that answered the measurement ``1 + input_delay_steps``
+before this one (the first measurement predicts with zero torque). In ``lockstep`` the plant
+applies each command in its own period (``input_delay_steps = 0``); if the command has not
+arrived yet when the next measurement does (two topics, no ordering between them), the
+measurement waits for it up to ``sync_timeout_s`` (then the newest command known is used and a
+sync miss counted). In ``realtime`` the plant applies a command from its next tick on, so
+``input_delay_steps = 1`` matches it; nothing waits there.
+
+Bad input: a measurement with wrong names or sizes, or non-finite values, gives a predict-only
+step (counted, WARN); in ``realtime`` so does a measurement older than ``stale_after_s``
+(its stamp against the wall clock). Measurements not newer than the last one are dropped
+(counted). The estimate never becomes non-finite (the observer guards its update).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from rclpy.clock import Clock, ClockType
+from sensor_msgs.msg import JointState
+
+from ..recording import content
+from ..recording import topics as T
+from . import common
+from .codec import CdrError, JointStateCodec
+from .common import (
+    OK,
+    WARN,
+    Diagnostics,
+    FlexNode,
+    RateMeter,
+    Samples,
+    endpoint_counts,
+    qos,
+    run_node,
+    wall_ns,
+)
+from .params import ConfigParameters, ScenarioParameters
+
+MODES = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class ObserverNodeConfig:
+    """Operation of :class:`ObserverNode` (the filter's tuning is ``observer.*``)."""
+
+    mode: str = field(default="lockstep", metadata={
+        "doc": "lockstep (wait for the command of the previous period) or realtime",
+        "unit": ""})
+    input_delay_steps: int = field(default=0, metadata={
+        "doc": "periods between a measurement and the period its command is applied in "
+        "(0 lockstep, 1 realtime)", "unit": "steps", "min": 0, "max": 1})
+    sync_timeout_s: float = field(default=1.0, metadata={
+        "doc": "lockstep: how long a measurement waits for the previous period's command",
+        "unit": "s", "min": 1e-4, "max": 3600.0})
+    stale_after_s: float = field(default=0.01, metadata={
+        "doc": "realtime: a measurement older than this (stamp vs wall clock) is not used "
+        "(predict only); no measurement for this long is reported stale", "unit": "s",
+        "min": 1e-4, "max": 60.0})
+    diagnostics_period_s: float = field(default=0.2, metadata={
+        "doc": "period of the /diagnostics status (wall time)", "unit": "s", "min": 0.01,
+        "max": 60.0})
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"ObserverNodeConfig.mode must be one of {MODES}, got {self.mode!r}")
+        for n in ("sync_timeout_s", "stale_after_s", "diagnostics_period_s"):
+            v = getattr(self, n)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"ObserverNodeConfig.{n} must be a positive number, got {v!r}")
+        if self.input_delay_steps not in (0, 1):
+            raise ValueError(
+                f"ObserverNodeConfig.input_delay_steps must be 0 or 1, got {self.input_delay_steps}")
+
+
+class ObserverNode(FlexNode):
+    """Kalman observer node (module docstring)."""
+
+    def __init__(self, **kwargs):
+        super().__init__("observer", **kwargs)
+        from ..model.erls import ErlsModel
+        from ..sim.closedloop import build_blocks
+
+        self.node_params = ConfigParameters(
+            self, ObserverNodeConfig, read_only=("mode", "diagnostics_period_s"))
+        self.scenario_params = ScenarioParameters(
+            self, "mpc", ("control_dt_s", "q0_rad"), model=True, observer=True)
+        self.cfg = self.node_params.config
+        self.realtime = self.cfg.mode == "realtime"
+        scenario = self.scenario_params.scenario
+        blocks = build_blocks(scenario, with_plant=False)
+        self.observer = blocks.observer
+        self.nominal = ErlsModel(scenario.model)
+        self.est_names = content.state_estimate_names(self.nominal, self.observer)
+        self.meas_codec = JointStateCodec(T.MEASUREMENT_NAMES)
+        self.cmd_codec = JointStateCodec(T.COMMAND_NAMES)
+        self.est_codec = JointStateCodec(self.est_names)
+
+        qo = common.QOS_OVERRIDES()
+        self.pub_est = self.create_publisher(JointState, T.STATE_ESTIMATE, qos(T.STATE_ESTIMATE),
+                                             qos_overriding_options=qo)
+        self.sub_meas = self.create_subscription(
+            JointState, T.MEASUREMENT, self._on_measurement, qos(T.MEASUREMENT), raw=True,
+            qos_overriding_options=qo)
+        self.sub_cmd = self.create_subscription(
+            JointState, T.TORQUE_COMMAND, self._on_command, qos(T.TORQUE_COMMAND), raw=True,
+            qos_overriding_options=qo)
+
+        self.commands: OrderedDict[int, float] = OrderedDict()
+        self.stamps: deque[int] = deque(maxlen=4)   # stamps of the processed measurements
+        self.u_prev = 0.0
+        self.pending: tuple[int, np.ndarray | None] | None = None
+        self.pending_deadline = 0.0
+        self.last_rx = None
+        self.n_meas = 0
+        self.n_invalid = 0
+        self.n_stale = 0
+        self.n_dropped = 0
+        self.n_sync_wait = 0
+        self.n_sync_miss = 0
+        self.n_bad_commands = 0
+        self.rate = RateMeter()
+        self.step_time = Samples(2000)
+        self._last_report: dict[str, int] = {}
+        self.diagnostics = Diagnostics(
+            self, self._status, self.cfg.diagnostics_period_s,
+            endpoint_counts({T.STATE_ESTIMATE: self.pub_est},
+                            {T.MEASUREMENT: self.sub_meas, T.TORQUE_COMMAND: self.sub_cmd}))
+        self._timer = self.create_timer(0.01, self._on_timer,
+                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.get_logger().info(
+            f"{self.cfg.mode} observer, {self.observer.nstates} states, period "
+            f"{scenario.control_dt_s * 1e3:g} ms")
+
+    # ------------------------------------------------------------------ inputs
+    def _on_command(self, data: bytes) -> None:
+        try:
+            m = self.cmd_codec.decode(data)
+        except CdrError:
+            self.n_bad_commands += 1
+            return
+        if m.names != T.COMMAND_NAMES or m.effort.shape[0] != 1 or not math.isfinite(
+            float(m.effort[0])
+        ):
+            self.n_bad_commands += 1
+            return
+        self.commands[m.stamp_ns] = float(m.effort[0])
+        while len(self.commands) > 64:
+            self.commands.popitem(last=False)
+        if self.pending is not None and self._needed_stamp() == m.stamp_ns:
+            stamp, y = self.pending
+            self.pending = None
+            self._process(stamp, y)
+
+    def _on_measurement(self, data: bytes) -> None:
+        self.last_rx = time.monotonic()
+        try:
+            m = self.meas_codec.decode(data)
+        except CdrError:
+            self.n_invalid += 1
+            return  # no stamp to answer with
+        stamp = m.stamp_ns
+        last = self.pending[0] if self.pending is not None else (
+            self.stamps[-1] if self.stamps else None)
+        if last is not None and stamp <= last:
+            self.n_dropped += 1
+            return
+        y = None
+        if m.names == T.MEASUREMENT_NAMES and m.position.shape[0] == 2:
+            y = np.array(m.position, dtype=float)
+        if self.realtime and (wall_ns() - stamp) * 1e-9 > self.cfg.stale_after_s:
+            self.n_stale += 1
+            y = None
+        if self.pending is not None:  # a newer measurement: stop waiting for the old one
+            self.n_sync_miss += 1
+            old_stamp, old_y = self.pending
+            self.pending = None
+            self._process(old_stamp, old_y)
+        need = self._needed_stamp()
+        if not self.realtime and need is not None and need not in self.commands:
+            self.n_sync_wait += 1
+            self.pending = (stamp, y)
+            self.pending_deadline = time.monotonic() + self.cfg.sync_timeout_s
+            return
+        self._process(stamp, y)
+
+    def _needed_stamp(self) -> int | None:
+        """Stamp of the command held over the period before the next measurement."""
+        d = self.cfg.input_delay_steps
+        if len(self.stamps) < 1 + d:
+            return None
+        return self.stamps[-1 - d]
+
+    def _on_timer(self) -> None:
+        upd = self.node_params.take_update()
+        if upd is not None:
+            self.cfg = upd
+        if self.pending is not None and time.monotonic() > self.pending_deadline:
+            self.n_sync_miss += 1
+            stamp, y = self.pending
+            self.pending = None
+            self.get_logger().warning(
+                f"no command stamped {self._needed_stamp()} ns within "
+                f"{self.cfg.sync_timeout_s:g} s: predicting with the newest one")
+            self._process(stamp, y)
+
+    # ------------------------------------------------------------------ step
+    def _process(self, stamp: int, y: np.ndarray | None) -> None:
+        need = self._needed_stamp()
+        if need is not None:
+            u = self.commands.get(need)
+            if u is None:  # not there: the newest command known before it, else the last one
+                older = [s for s in self.commands if s <= need]
+                u = self.commands[older[-1]] if older else self.u_prev
+            self.u_prev = u
+        t0 = time.perf_counter()
+        if y is None:
+            self.n_invalid += 1
+            self.observer.step_predict_only(self.u_prev)
+        else:
+            self.observer.step(y, self.u_prev)
+            if self.observer.last_step_predict_only:
+                self.n_invalid += 1
+        d = content.state_estimate(stamp, self.nominal, self.observer)
+        self.pub_est.publish(self.est_codec.encode(stamp, d["position"], d["velocity"]))
+        self.step_time.add(time.perf_counter() - t0)
+        self.stamps.append(stamp)
+        self.n_meas += 1
+        self.rate.tick()
+
+    # ------------------------------------------------------------------ diagnostics
+    def _status(self):
+        st = self.step_time.stats(1e6)
+        values = {
+            "mode": self.cfg.mode,
+            "estimates": self.n_meas,
+            "rate_hz": self.rate.rate_hz(),
+            "predict_only": self.observer.n_predict_only,
+            "invalid_measurements": self.n_invalid,
+            "stale_measurements": self.n_stale,
+            "dropped_out_of_order": self.n_dropped,
+            "sync_waits": self.n_sync_wait,
+            "sync_misses": self.n_sync_miss,
+            "invalid_commands": self.n_bad_commands,
+            "step_median_us": st["median"],
+            "step_p99_us": st["p99"],
+            "spectral_radius": float(self.observer.spectral_radius),
+        }
+        age = None if self.last_rx is None else time.monotonic() - self.last_rx
+        values["measurement_age_s"] = math.nan if age is None else age
+        if self.n_meas and age is not None and age > max(self.cfg.stale_after_s, 0.5):
+            return WARN, f"stale input: no measurement for {age:.2f} s", values
+        now = {k: values[k] for k in ("invalid_measurements", "stale_measurements",
+                                      "sync_misses", "invalid_commands")}
+        news = {k: v - self._last_report.get(k, 0) for k, v in now.items()}
+        self._last_report = now
+        if any(v > 0 for v in news.values()):
+            parts = [f"{v} {k.replace('_', ' ')}" for k, v in news.items() if v > 0]
+            return WARN, "since last report: " + ", ".join(parts), values
+        if not self.n_meas:
+            return OK, "waiting for measurements", values
+        return OK, "estimating", values
+
+
+def main(args=None) -> int:
+    """Entry point of the ``observer_node`` executable."""
+    return run_node(ObserverNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
