@@ -56,9 +56,9 @@ def write_inprocess_run(path: Path, *, n: int = 400, dt_s: float = 5e-3, metadat
             ns = int(round(t[k] * 1e9))
             bag.write(T.MEASUREMENT, M.joint_state(ns, T.MEASUREMENT_NAMES, [q[k], u10[k]]), ns)
             if with_plant_state:
-                pos = np.zeros(15)
-                pos[0], pos[14] = q[k], u10[k]
-                eff = np.zeros(15)
+                pos = np.zeros(len(T.PLANT_STATE_NAMES))
+                pos[0], pos[T.PLANT_STATE_NAMES.index("u10_local")] = q[k], u10[k]
+                eff = np.zeros(len(T.PLANT_STATE_NAMES))
                 eff[0] = tau[k]
                 bag.write(T.PLANT_STATE, M.joint_state(ns, T.PLANT_STATE_NAMES, pos, pos, eff), ns)
             bag.write(T.TORQUE_COMMAND, M.joint_state(ns, T.COMMAND_NAMES, effort=[tau[k]]), ns)
@@ -92,9 +92,9 @@ def write_realtime_run(path: Path, *, diag_values=None) -> dict:
                 bag.write(T.TORQUE_COMMAND, M.joint_state(ns, T.COMMAND_NAMES, effort=[tau[k]]),
                           ns + lat * 1000)
             if k not in drop_ps:
-                pos = np.zeros(15)
-                pos[0], pos[14] = q[k], u10[k]
-                eff = np.zeros(15)
+                pos = np.zeros(len(T.PLANT_STATE_NAMES))
+                pos[0], pos[T.PLANT_STATE_NAMES.index("u10_local")] = q[k], u10[k]
+                eff = np.zeros(len(T.PLANT_STATE_NAMES))
                 eff[0] = tau[k]
                 bag.write(T.PLANT_STATE, M.joint_state(ns, T.PLANT_STATE_NAMES, pos, (), eff),
                           ns + 60_000)

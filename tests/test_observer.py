@@ -332,7 +332,7 @@ def _plant_linear_model():
 
 @pytest.mark.parametrize("disturbance", ["none", "input", "output"])
 def test_plant_model_observer_converges(disturbance):
-    """On the 26-state linearized plant: -1.3 x a vibrating state, errors of q, u2, u10, u12
+    """On the 26-state linearized plant: -1.3 x a vibrating state, errors of q, u1, u10, u12
     within 10 % of their amplitude after 25 ms and stable error dynamics."""
     sys = _plant_linear_model()
     obs = KalmanObserver(sys, ObserverConfig(disturbance=disturbance))
@@ -346,6 +346,7 @@ def test_plant_model_observer_converges(disturbance):
     xs, ys, us = _simulate(sys, x, lambda k: 0.0, n)
     obs.reset(-1.3 * x)
     est = np.array([obs.step(ys[k], us[k]) for k in range(n)])[:, : sys.nstates]
-    idx = [sys.state_index(name) for name in ("q", "u2", "u10", "u12")]
+    # u2 (B y) is the zeroed ERLS coordinate of the default model; u1 (B x) stands in for it
+    idx = [sys.state_index(name) for name in ("q", "u1", "u10", "u12")]
     rel = np.abs(est[:, idx] - xs[:, idx]) / np.max(np.abs(xs[:, idx]), axis=0)
     assert np.all(rel[25:] < TOL["converge_frac"]), rel[25:].max(axis=0)

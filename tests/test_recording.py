@@ -177,8 +177,9 @@ CASES = [
     (T.JOINT_STATE, M.joint_state(1_234_567_891, T.MEASUREMENT_NAMES, [0.5, -1.25e-4]),
      _rclpy_joint_state),
     (T.JOINT_STATE,
-     M.joint_state(3_000_000_001, T.PLANT_STATE_NAMES, np.linspace(-1, 1, 15),
-                   np.linspace(2, 3, 15), [4.5] + [0.0] * 14, frame_id="crank_link"),
+     M.joint_state(3_000_000_001, T.PLANT_STATE_NAMES, np.linspace(-1, 1, len(T.PLANT_STATE_NAMES)),
+                   np.linspace(2, 3, len(T.PLANT_STATE_NAMES)),
+                   [4.5] + [0.0] * (len(T.PLANT_STATE_NAMES) - 1), frame_id="crank_link"),
      _rclpy_joint_state),
     (T.JOINT_STATE, M.joint_state(7, T.COMMAND_NAMES, [float("nan")], effort=[-5.0]),
      _rclpy_joint_state),
@@ -407,9 +408,9 @@ def test_raw_cdr_from_rclpy_round_trip(tmp_path):
             m = JointState()
             m.header.stamp.sec, m.header.stamp.nanosec = k, 500
             m.name = list(T.PLANT_STATE_NAMES)
-            m.position = [float(k + i) for i in range(15)]
-            m.velocity = [float(-i) for i in range(15)]
-            m.effort = [1.5 * k] + [0.0] * 14
+            m.position = [float(k + i) for i in range(len(T.PLANT_STATE_NAMES))]
+            m.velocity = [float(-i) for i in range(len(T.PLANT_STATE_NAMES))]
+            m.effort = [1.5 * k] + [0.0] * (len(T.PLANT_STATE_NAMES) - 1)
             bag.write_raw(T.PLANT_STATE, serialize_message(m), k * 10**9 + 900,
                           k * 10**9 + 500)
             msgs.append(m)

@@ -134,7 +134,7 @@ def _validate(obj) -> None:
 #: Choices of :attr:`MpcConfig.qp_variables`.
 QP_VARIABLES = ("levels", "moves", "whitened")
 #: Choices of :attr:`MpcConfig.terminal_cost`.
-TERMINAL_COSTS = ("none", "lqr")
+TERMINAL_COSTS = ("none", "lqr", "lqr_moves")
 #: Regularization of the terminal LQ state weight, relative to its largest diagonal entry in
 #: the balanced coordinates of A (so that it is tiny for every state whatever its unit).
 TERMINAL_STATE_REG = 1e-9
@@ -598,17 +598,32 @@ class MpcController:
             X = np.delete(X, n, axis=1)
         ns = n + 1
         self._terminal = None
-        if cfg.terminal_cost == "lqr":
+        if cfg.terminal_cost != "none":
             ip = plant_state_indices(sys, cfg.n_plant_states)
             Ap, Bp = sys.A[np.ix_(ip, ip)], sys.B[ip]
             Cw = sys.C[np.ix_([self._iq, self._iu], ip)]
             if np.any(sys.D[[self._iq, self._iu]] != 0.0):
-                raise ValueError("terminal_cost='lqr' needs D = 0 on the outputs "
-                                 f"{cfg.q_output!r} and {cfg.u10_output!r}")
+                raise ValueError(f"terminal_cost={cfg.terminal_cost!r} needs D = 0 on the "
+                                 f"outputs {cfg.q_output!r} and {cfg.u10_output!r}")
             x_ref = rest_state(Ap, Cw[0])
+            Xs, Xu = X[ip, :ns], X[ip, ns:]
+            if cfg.terminal_cost == "lqr_moves":
+                npl = ip.size
+                Av = np.zeros((npl + 1, npl + 1))
+                Av[:npl, :npl] = Ap
+                Av[:npl, npl:] = Bp
+                Av[npl, npl] = 1.0
+                Bv = np.zeros((npl + 1, 1))
+                Bv[:npl] = Bp
+                Bv[npl] = 1.0
+                Ap, Bp = Av, Bv
+                Cw = np.hstack([Cw, np.zeros((2, 1))])
+                x_ref = np.append(x_ref, 0.0)
+                Xs = np.vstack([Xs, T[hp - 1, :ns]])
+                Xu = np.vstack([Xu, T[hp - 1, ns:]])
             # plant part of the terminal state x(k+hp) = Xs s + Xu dU, its rest state x_ref r
-            self._terminal = dict(Ap=Ap, Bp=Bp, Cw=Cw, x_ref=x_ref, Xs=X[ip, :ns],
-                                  Xu=X[ip, ns:], key=None, Pf=None, P=None)
+            self._terminal = dict(Ap=Ap, Bp=Bp, Cw=Cw, x_ref=x_ref, Xs=Xs,
+                                  Xu=Xu, key=None, Pf=None, P=None)
         self._ns = ns
         self._Fy = np.ascontiguousarray(Y[..., :ns].reshape(hp * self._np, ns))
         self._Ty = np.ascontiguousarray(Y[..., ns:].reshape(hp * self._np, hc))

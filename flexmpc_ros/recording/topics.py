@@ -44,11 +44,15 @@ TOPIC_TYPES: dict[str, str] = {
 JOINT_STATE_TOPICS: tuple[str, ...] = tuple(t for t, ty in TOPIC_TYPES.items() if ty == JOINT_STATE)
 
 # ---- joint names used in the JointState messages ------------------------------------------
-N_ELASTIC = 12
 MEASUREMENT_NAMES: tuple[str, ...] = ("crank", "follower_midspan")  # position [q, u10_local]
-ELASTIC_NAMES: tuple[str, ...] = tuple(f"u{i}" for i in range(1, N_ELASTIC + 1))
-PLANT_STATE_NAMES: tuple[str, ...] = ("q", *ELASTIC_NAMES, "u9_local", "u10_local")
-STATE_ESTIMATE_NAMES: tuple[str, ...] = ("q", *ELASTIC_NAMES)  # + disturbance names appended
+#: Elastic coordinates of the default model (1/1/2 mesh, ``erls_zeroed='B_y'``: u2 is the zeroed
+#: one, the hub rotation uA is elastic). The recorder and the analysis read names from the
+#: messages; these constants only describe the default (see recording/content.py).
+ELASTIC_NAMES: tuple[str, ...] = ("u1", *(f"u{i}" for i in range(3, 13)), "uA")
+N_ELASTIC = len(ELASTIC_NAMES)
+#: ``q`` is the crank angle at the motor (encoder), ``q_erls`` the ERLS coordinate.
+PLANT_STATE_NAMES: tuple[str, ...] = ("q", "q_erls", *ELASTIC_NAMES, "u9_local", "u10_local")
+STATE_ESTIMATE_NAMES: tuple[str, ...] = ("q", "q_erls", *ELASTIC_NAMES)  # + disturbance names
 COMMAND_NAMES: tuple[str, ...] = ("crank",)  # torque_command, applied_command, reference
 
 # ---- QoS ---------------------------------------------------------------------------------
