@@ -40,6 +40,11 @@ _INT64_MAX = 2**63 - 1
 _DOUBLE_MAX = sys.float_info.max
 
 
+def value_kind(value) -> str:
+    """``"bool"``, ``"int"``, ``"float"`` or ``"str"``: the parameter kind of a value."""
+    return _kind(value)
+
+
 def _kind(value) -> str:
     if isinstance(value, bool):
         return "bool"
