@@ -1,0 +1,146 @@
+"""``flexmpc run``: the ROS 2 nodes as separate processes, one scenario, recorded, metrics printed.
+
+The scenario options are those of ``flexmpc simulate`` (same defaults: S0), so
+``flexmpc run --mode lockstep`` and ``flexmpc simulate`` run the same blocks and give the same
+metrics. ``--param NODE:NAME=VALUE`` sets any declared ROS parameter of a node (``ros2 param``
+names: ``controller:mpc.hp=155``, ``plant:command_timeout_s=0.5``); scenario parameters
+(``control_dt_s``, ``model.*``, ``perturb.*``, ``observer.*``, ``mpc.*``, ``pid.*`` ...) are the
+run's and reach every node that uses them. See :mod:`flexmpc_ros.ros.launcher` for how the graph
+is started, connected and stopped.
+
+Exit status: 0 after a complete run; 1 when a node failed to start, the graph did not connect,
+a node died or the recording is unreadable (the message names the node and shows its stderr);
+2 for bad arguments; 130 when interrupted (every started process is stopped first).
+"""
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from pathlib import Path
+
+from flexmpc_ros.commands._common import emit_json
+
+HELP = ("start the ROS 2 nodes as processes, run one scenario (lockstep or realtime), "
+        "record it and print the metrics")
+
+
+def add_arguments(p) -> None:
+    from flexmpc_ros.params import PERTURBABLE
+
+    p.add_argument("--controller", choices=("mpc", "pid"), default="mpc",
+                   help="controller node(s): mpc (observer_node + controller_node) or pid_node")
+    # the scenario options of `flexmpc simulate` (same names, same defaults: scenario S0)
+    p.add_argument("--fc", type=float, default=1000.0, metavar="HZ",
+                   help="control frequency [Hz]: 1000 / k for an integer k (plant runs at 1 kHz)")
+    p.add_argument("--hp", type=int, default=None, metavar="N", help="MPC prediction horizon")
+    p.add_argument("--hc", type=int, default=None, metavar="N", help="MPC control horizon")
+    p.add_argument("--step", type=float, default=0.5, metavar="RAD", help="reference step [rad]")
+    p.add_argument("--duration", type=float, default=4.0, metavar="S", help="simulated time [s]")
+    p.add_argument("--perturb", nargs="*", default=[], metavar="NAME=FACTOR",
+                   help="true plant parameters the controller does not know: "
+                        + ", ".join(PERTURBABLE + ("torque_gain",)))
+    p.add_argument("--torque-noise", type=float, default=0.0, metavar="STD",
+                   help="white torque noise added by the actuator [N m]")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: the plant waits for every command (results equal the "
+                        "in-process simulation); realtime: 1 kHz wall clock, zero-order hold")
+    p.add_argument("--bag", metavar="FILE.mcap", default=None,
+                   help="recording to write (default runs/<controller>-<mode>-<time>.mcap)")
+    p.add_argument("--param", nargs="*", action="extend", default=[], metavar="NODE:NAME=VALUE",
+                   help="set a ROS parameter of a node (plant, observer, controller, pid, "
+                        "recorder)")
+    p.add_argument("--domain-id", type=int, default=None, metavar="N",
+                   help="ROS domain id (default: a free one from 1..100)")
+    p.add_argument("--discovery", choices=("localhost", "subnet", "env"), default="localhost",
+                   help="ROS_AUTOMATIC_DISCOVERY_RANGE of the nodes (default localhost)")
+    p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+                   help="time for the graph to connect before giving up (default 30 s)")
+    p.add_argument("--log-dir", metavar="DIR", default=None,
+                   help="keep the node logs and parameter files here")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(_parser=p)
+
+
+def _default_bag(controller: str, mode: str) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return str(Path("runs") / f"{controller}-{mode}-{stamp}.mcap")
+
+
+def run(args) -> int:
+    from flexmpc_ros.commands.simulate import scenario_from_args
+    from flexmpc_ros.ros import launcher as L
+
+    parser = args._parser
+    scenario = scenario_from_args(args, parser)
+    try:
+        overrides = L.parse_param_overrides(args.param, args.controller)
+        scenario = L.apply_scenario_overrides(scenario, overrides)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if args.domain_id is not None and not 0 <= args.domain_id <= 232:
+        parser.error(f"--domain-id must be in 0..232, got {args.domain_id}")
+    if not args.connect_timeout > 0:
+        parser.error(f"--connect-timeout must be positive, got {args.connect_timeout}")
+    bag = args.bag or _default_bag(args.controller, args.mode)
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        res = L.run_graph(
+            scenario, mode=args.mode, bag=bag, overrides=overrides, domain_id=args.domain_id,
+            discovery=args.discovery, connect_timeout_s=args.connect_timeout,
+            log_dir=args.log_dir,
+        )
+    except L.LaunchError as exc:
+        print(f"flexmpc run: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("flexmpc run: interrupted; all nodes stopped", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+    from flexmpc_ros.commands.inspect import load_run, metrics_or_error
+
+    run_data, status = load_run(res.bag, "flexmpc run")
+    if run_data is None:
+        return 1
+    metrics, reason = metrics_or_error(run_data)
+    if metrics is None:
+        print(f"flexmpc run: error: {reason}", file=sys.stderr)
+        return 1
+    out = dict(metrics)
+    out.update({
+        "bag": res.bag, "mode": res.mode, "controller": res.controller,
+        "domain_id": res.domain_id, "wall_s": res.wall_s, "connect_s": res.connect_s,
+        "steps_per_wall_s": res.steps_per_wall_s,
+    })
+    for key in ("late_commands", "missed_commands", "watchdog_periods", "overruns",
+                "latency_median_us", "latency_p99_us"):
+        v = res.plant_status.get(key)
+        if v is not None:
+            try:
+                out[f"plant_{key}"] = float(v)
+            except ValueError:
+                pass
+    if args.json:
+        emit_json(out)
+        return 0
+    from flexmpc_ros.analysis.runs import run_label
+    from flexmpc_ros.sim.metrics import format_table
+
+    print(format_table([(run_label(run_data), metrics)]))
+    sp = res.steps_per_wall_s
+    print(f"{res.mode} run over ROS 2 (domain {res.domain_id}): {res.wall_s:.2f} s wall"
+          + (f", {sp:.0f} plant periods per wall second" if sp else ""))
+    if res.mode == "realtime":
+        for key in ("on_time_fraction", "latency_median_us", "latency_p99_us",
+                    "late_commands", "messages_lost", "plant_tick_gaps"):
+            if key in metrics:
+                print(f"  {key}: {metrics[key]}")
+    print(f"recorded to {res.bag}")
+    return 0
