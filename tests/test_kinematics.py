@@ -33,6 +33,10 @@ TOL = {
     # largest jump of a link angle between sweep samples 0.05 rad apart (|th'| < 7 on the sweep):
     # a switch to the crossed branch jumps by ~1 rad or more
     "branch_jump_rad": 0.5,
+    # spec: "the crank can reach |q| < 163.3 deg only" (rounded to 0.1 deg)
+    "spec_dead_point_deg": 0.05,
+    # |BD| at the fold vs L3 - L2: roundoff of acos and cos
+    "fold_rel": 1e-12,
 }
 
 P = PlantParams()
@@ -79,10 +83,10 @@ def test_open_branch_and_continuity():
 def test_dead_point_angle_is_the_fold():
     dp = dead_point_angle(*LENGTHS)
     # spec: the crank reaches |q| < 163.3 deg only
-    assert math.degrees(dp) == pytest.approx(163.3, abs=0.05)
+    assert math.degrees(dp) == pytest.approx(163.3, abs=TOL["spec_dead_point_deg"])
     # at the fold |BD| = L3 - L2 (coupler folded back onto the follower)
     B = P.L1 * e(dp)
-    assert np.linalg.norm(B - D_POS) == pytest.approx(P.L3 - P.L2, rel=1e-12)
+    assert np.linalg.norm(B - D_POS) == pytest.approx(P.L3 - P.L2, rel=TOL["fold_rel"])
     # a crank-rocker whose crank turns fully never folds
     assert dead_point_angle(0.1, 0.5, 0.5, 0.4) is None
 

@@ -9,7 +9,9 @@ run's and reach every node that uses them. See :mod:`flexmpc_ros.ros.launcher` f
 is started, connected and stopped.
 
 Exit status: 0 after a complete run; 1 when a node failed to start, the graph did not connect,
-a node died or the recording is unreadable (the message names the node and shows its stderr);
+a node died or the recording is unreadable (the message names the node and shows its stderr),
+or when the plant faulted (dead point: the metrics of the run so far are printed, as by
+``flexmpc simulate``);
 2 for bad arguments; 130 when interrupted (every started process is stopped first).
 """
 from __future__ import annotations
@@ -127,9 +129,11 @@ def run(args) -> int:
                 out[f"plant_{key}"] = float(v)
             except ValueError:
                 pass
+    out["fault"] = res.fault
+    status_code = 0 if res.fault is None else 1
     if args.json:
         emit_json(out)
-        return 0
+        return status_code
     from flexmpc_ros.analysis.runs import run_label
     from flexmpc_ros.sim.metrics import format_table
 
@@ -142,5 +146,7 @@ def run(args) -> int:
                     "late_commands", "messages_lost", "plant_tick_gaps"):
             if key in metrics:
                 print(f"  {key}: {metrics[key]}")
+    if res.fault:
+        print(f"plant fault: {res.fault}")
     print(f"recorded to {res.bag}")
-    return 0
+    return status_code

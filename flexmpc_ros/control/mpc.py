@@ -14,7 +14,8 @@ the quadratic program solved every period is
     \min_{\Delta\mathcal U,\ \sigma_q,\ \sigma_u}\ &\sum_{i=1}^{H_p}
         w_q\,(r - \hat q(k+i))^2 + w_{u10}\,\hat u_{10}(k+i)^2
         + \sum_{j=0}^{H_c-1} w_{\Delta\tau}\,\Delta\tau(k+j)^2
-        + \sum_{i=0}^{H_p-1} w_\tau\,\tau(k+i)^2 \\
+        + \sum_{i=0}^{H_p-1} w_\tau\,\tau(k+i)^2
+        + \lambda\,(\xi(k+H_p) - \xi_{ref})^T P_f\,(\xi(k+H_p) - \xi_{ref}) \\
         &+ \rho_{1,q}\,\sigma_q + \rho_{2,q}\,\sigma_q^2
          + \rho_{1,u}\,\sigma_u + \rho_{2,u}\,\sigma_u^2 \\
     \text{s.t.}\ & |\tau(k+j)| \le \tau_{max},\quad |\Delta\tau(k+j)| \le \Delta\tau_{max}
@@ -22,6 +23,31 @@ the quadratic program solved every period is
     & q_{min} - \sigma_q \le \hat q(k+i) \le q_{max} + \sigma_q,\quad
       |\hat u_{10}(k+i)| \le u_{10,max} + \sigma_u \quad (i = 1\dots H_p,\ \text{soft}) \\
     & \sigma_q \ge 0,\ \sigma_u \ge 0 .
+
+Terminal cost (quasi-infinite horizon, ``terminal_cost``, weight :math:`\lambda` =
+``terminal_scale``): :math:`P_f` is the cost-to-go of an unconstrained infinite-horizon LQ tail
+on the plant part of the model (the observer's disturbance states ``d_*`` get none), from the
+DARE, minus the stage cost of the last predicted state that the sum already counts (see
+:func:`terminal_lqr_weight`); :math:`\xi_{ref}` is the rest state at the reference
+(:func:`rest_state`: every state at rest, the crank output at :math:`r`). Two tails:
+
+``"lqr"``
+    :math:`\xi = x`, the tail's input the torque with weight ``terminal_r`` on
+    :math:`\tau^2`, stage weight :math:`C_w^T W C_w` (:math:`W = \mathrm{diag}(w_q, w_{u10})`).
+``"lqr_moves"`` (default)
+    :math:`\xi = [x; \tau(k+H_p-1)]`, the tail's input the torque *move* with weight
+    ``terminal_r`` on :math:`\Delta\tau^2`; the torque held at the end of the horizon is part
+    of the terminal state, stage weight :math:`\mathrm{blkdiag}(C_w^T W C_w, w_\tau)`. With
+    ``terminal_r = w_dtau`` this is the MPC's own cost continued to infinity (exact for the
+    unconstrained problem with ``hc = hp``).
+
+The tail ignores the constraints: with the MPC's own move weight it believes it can brake with
+any torque and the predicted approach is too fast (on the flexible four-bar at ``hp = 55`` the
+overshoot *grows* with the ``"lqr"`` tail). A larger ``terminal_r`` in ``"lqr_moves"``
+makes the assumed tail reverse the torque slowly, about as slowly as the torque limit forces
+the real one to, which is what removes the overshoot at the short horizon. Per step the terminal
+cost changes nothing: it adds a constant to the Hessian and terms in ``x_hat``, ``tau_prev`` and
+``r`` to the gradient's precomputed map. With ``delay_steps = 1`` the tail ignores the delay.
 
 The soft constraints share one slack per signal (the largest violation over the horizon) with an
 exact :math:`\ell_1` penalty plus a small quadratic, so the QP is always feasible and the
@@ -73,6 +99,7 @@ import osqp
 import scipy.linalg
 import scipy.sparse as sp
 
+from flexmpc_ros.control.observer import solve_filter_riccati
 from flexmpc_ros.model.linear import LinearSystem
 
 #: OSQP treats bounds at or beyond this magnitude as infinite.
@@ -399,33 +426,35 @@ def rest_state(A, c, tol: float = 1e-9) -> np.ndarray:
     return N @ (cn / nrm2)
 
 
-def terminal_lqr_weight(A, B, Cw, W, r: float, reg: float = TERMINAL_STATE_REG):
-    r"""Terminal weight of the infinite-horizon LQ tail: :math:`P - C_w^T W C_w`.
+def terminal_lqr_weight(A, B, Q0, r: float, reg: float = TERMINAL_STATE_REG):
+    r"""Terminal weight of an infinite-horizon LQ tail: :math:`P - Q_0`.
 
     :math:`P` solves the control DARE
 
     .. math::
         P = A^T P A - A^T P B (r + B^T P B)^{-1} B^T P A + Q,\qquad
-        Q = C_w^T W C_w + \epsilon\,ar q\,D^{-2},
+        Q = Q_0 + \epsilon\,\bar q\,D^{-2},
 
     with :math:`D` the balancing scaling of ``A`` (``scipy.linalg.matrix_balance``),
-    :math:`ar q` the largest diagonal entry of :math:`D C_w^T W C_w D` and
-    :math:`\epsilon` = ``reg`` (the tiny regularization makes :math:`Q > 0` in balanced units,
-    so the DARE is solvable whatever the model's detectability). It is solved by duality with
-    :func:`flexmpc_ros.control.observer.solve_filter_riccati` (``A^T``, ``B^T``), which scales
-    the badly conditioned plant model first. :math:`x^T P x` is the LQ cost-to-go from
-    :math:`x`, *including* the stage cost of :math:`x` itself; the MPC's sum already counts the
-    stage cost of the last predicted state, so the terminal weight is
-    :math:`P - C_w^T W C_w = (A - BK)^T P (A - BK) + K^T r K + \epsilonar q D^{-2} \succeq 0`.
+    :math:`\bar q` the largest diagonal entry of :math:`D Q_0 D` and :math:`\epsilon` =
+    ``reg``: the tiny regularization makes :math:`Q > 0` in balanced units (so the DARE is
+    solvable whatever the detectability of the weighted outputs) without changing :math:`P`
+    noticeably. The equation is solved by duality with
+    :func:`flexmpc_ros.control.observer.solve_filter_riccati` on ``(A^T, B^T)``, which scales
+    the badly conditioned plant model (modes up to 6.7 kHz, ``cond(A)`` about 1e18 at 1 ms)
+    before calling ``scipy.linalg.solve_discrete_are`` and checks the residual.
+
+    :math:`x^T P x` is the LQ cost-to-go from :math:`x` *including* the stage cost
+    :math:`x^T Q_0 x` of :math:`x` itself. The MPC's sum already counts the stage cost of the
+    last predicted state, so the terminal weight is the rest,
+    :math:`P - Q_0 = (A - BK)^T P (A - BK) + K^T r K + \epsilon\,\bar q\,D^{-2} \succeq 0`.
 
     Parameters
     ----------
     A : ndarray, shape ``(n, n)``
     B : ndarray, shape ``(n, 1)``
-    Cw : ndarray, shape ``(p, n)``
-        Weighted outputs (``q`` and ``u10_local`` rows).
-    W : ndarray, shape ``(p,)``
-        Output weights.
+    Q0 : ndarray, shape ``(n, n)``
+        Symmetric positive semi-definite stage weight of the state.
     r : float
         Input weight (> 0).
     reg : float
@@ -434,27 +463,26 @@ def terminal_lqr_weight(A, B, Cw, W, r: float, reg: float = TERMINAL_STATE_REG):
     Returns
     -------
     Pf : ndarray, shape ``(n, n)``
-        Symmetric positive semi-definite terminal weight.
+        The terminal weight :math:`P - Q_0`, symmetric positive semi-definite.
     P : ndarray, shape ``(n, n)``
         The DARE solution.
-    """
-    from flexmpc_ros.control.observer import solve_filter_riccati
 
-    Q0 = Cw.T @ (np.asarray(W, dtype=float)[:, None] * Cw)
+    Raises
+    ------
+    ValueError
+        If the Riccati equation has no accurate solution.
+    """
     _, (d, _perm) = scipy.linalg.matrix_balance(A, permute=False, separate=True)
     qbar = float(np.max(np.diag(Q0) * d * d))
-    if not qbar > 0.0:
-        qbar = 1.0
-    Q = Q0 + np.diag(reg * qbar / (d * d))
+    Q = Q0 + np.diag(reg * (qbar if qbar > 0.0 else 1.0) / (d * d))
     try:
         P, _method = solve_filter_riccati(A.T, B.T, Q, np.array([[float(r)]]))
     except ValueError as exc:
-        raise ValueError(f"terminal_cost='lqr': the control Riccati equation has no "
-                         f"solution ({exc})") from None
+        raise ValueError(f"the terminal cost's control Riccati equation has no solution ({exc})"
+                         ) from None
     P = 0.5 * (P + P.T)
     Pf = P - Q0
-    Pf = 0.5 * (Pf + Pf.T)
-    return Pf, P
+    return 0.5 * (Pf + Pf.T), P
 
 
 class MpcController:
@@ -541,6 +569,30 @@ class MpcController:
         """Torque returned by the last step [N m] (the default ``u_prev_nm``)."""
         return self._u_last
 
+    @property
+    def terminal_weight(self) -> np.ndarray | None:
+        """Terminal weight ``Pf`` on the terminal cost's state (``None`` without one).
+
+        Shape ``(n_plant, n_plant)`` for ``terminal_cost="lqr"`` (the plant part of the state)
+        and ``(n_plant + 1, n_plant + 1)`` for ``"lqr_moves"`` (plant part and the held torque,
+        last); read-only, before ``terminal_scale``.
+        """
+        return None if self._terminal is None else self._terminal["Pf"]
+
+    @property
+    def terminal_rest_state(self) -> np.ndarray | None:
+        """Rest state of the terminal cost's state for a unit reference (``None`` without one).
+
+        The terminal cost is taken around ``q_ref * terminal_rest_state``; same layout as
+        :attr:`terminal_weight`.
+        """
+        return None if self._terminal is None else self._terminal["x_ref"].copy()
+
+    @property
+    def terminal_state_indices(self) -> np.ndarray | None:
+        """Indices into ``sys``'s states of the plant part that gets the terminal cost."""
+        return None if self._terminal is None else self._terminal["ip"].copy()
+
     #: Steps taken since :meth:`reset`.
     n_steps: int
     #: Steps that applied the fallback (failed solve or invalid input).
@@ -597,34 +649,10 @@ class MpcController:
             T = np.delete(T, n, axis=1)
             X = np.delete(X, n, axis=1)
         ns = n + 1
+        self._ns = ns
         self._terminal = None
         if cfg.terminal_cost != "none":
-            ip = plant_state_indices(sys, cfg.n_plant_states)
-            Ap, Bp = sys.A[np.ix_(ip, ip)], sys.B[ip]
-            Cw = sys.C[np.ix_([self._iq, self._iu], ip)]
-            if np.any(sys.D[[self._iq, self._iu]] != 0.0):
-                raise ValueError(f"terminal_cost={cfg.terminal_cost!r} needs D = 0 on the "
-                                 f"outputs {cfg.q_output!r} and {cfg.u10_output!r}")
-            x_ref = rest_state(Ap, Cw[0])
-            Xs, Xu = X[ip, :ns], X[ip, ns:]
-            if cfg.terminal_cost == "lqr_moves":
-                npl = ip.size
-                Av = np.zeros((npl + 1, npl + 1))
-                Av[:npl, :npl] = Ap
-                Av[:npl, npl:] = Bp
-                Av[npl, npl] = 1.0
-                Bv = np.zeros((npl + 1, 1))
-                Bv[:npl] = Bp
-                Bv[npl] = 1.0
-                Ap, Bp = Av, Bv
-                Cw = np.hstack([Cw, np.zeros((2, 1))])
-                x_ref = np.append(x_ref, 0.0)
-                Xs = np.vstack([Xs, T[hp - 1, :ns]])
-                Xu = np.vstack([Xu, T[hp - 1, ns:]])
-            # plant part of the terminal state x(k+hp) = Xs s + Xu dU, its rest state x_ref r
-            self._terminal = dict(Ap=Ap, Bp=Bp, Cw=Cw, x_ref=x_ref, Xs=Xs,
-                                  Xu=Xu, key=None, Pf=None, P=None)
-        self._ns = ns
+            self._terminal = self._terminal_maps(X[:, :ns], X[:, ns:], T[hp - 1])
         self._Fy = np.ascontiguousarray(Y[..., :ns].reshape(hp * self._np, ns))
         self._Ty = np.ascontiguousarray(Y[..., ns:].reshape(hp * self._np, hc))
         self._Fq, self._Tq = Y[:, self._iq, :ns], Y[:, self._iq, ns:]
@@ -632,6 +660,63 @@ class MpcController:
         self._Ft, self._Tt = T[:, :ns], T[:, ns:]
         # work vector of a step: z = [x_hat (n), tau_prev, v (hc, last solution), r]
         self._z = np.zeros(ns + hc + 1)
+
+    def _terminal_maps(self, Xs, Xu, T_last) -> dict:
+        r"""Model, stage weight and prediction maps of the terminal cost's state.
+
+        Parameters
+        ----------
+        Xs, Xu : ndarray, shapes ``(nz, ns)``, ``(nz, hc)``
+            Terminal state of the prediction model, :math:`\hat z(k+H_p) = X_s s + X_u \Delta
+            \mathcal U` (``z`` with the delay state, if any, already folded).
+        T_last : ndarray, shape ``(ns + hc,)``
+            The torque :math:`\tau(k+H_p-1)` held at the end of the horizon, same maps.
+
+        Returns
+        -------
+        dict
+            ``A, B`` (tail model), ``Cw`` (rows of ``q`` and ``u10`` on its state), ``x_ref``
+            (rest state for a unit reference), ``Xs, Xu`` (its prediction maps), ``ip`` (the
+            plant states' indices) and the cache ``key, Pf, P``.
+        """
+        cfg, sys = self._cfg, self._sys
+        ip = plant_state_indices(sys, cfg.n_plant_states)
+        A, B = sys.A[np.ix_(ip, ip)], sys.B[ip]
+        rows = [self._iq, self._iu]
+        if np.any(sys.D[rows] != 0.0):
+            raise ValueError(f"terminal_cost={cfg.terminal_cost!r} needs D = 0 on the outputs "
+                             f"{cfg.q_output!r} and {cfg.u10_output!r}, got {sys.D[rows, 0]}")
+        Cw = sys.C[np.ix_(rows, ip)]
+        x_ref = rest_state(A, Cw[0])
+        Xs, Xu = Xs[ip], Xu[ip]
+        if cfg.terminal_cost == "lqr_moves":
+            # tail state [x; tau(i-1)], input the move: x+ = A x + B tau(i-1) + B dtau
+            npl = ip.size
+            Av = np.eye(npl + 1)
+            Av[:npl, :npl] = A
+            Av[:npl, npl:] = B
+            A, B = Av, np.vstack([B, [[1.0]]])
+            Cw = np.hstack([Cw, np.zeros((2, 1))])
+            x_ref = np.append(x_ref, 0.0)
+            Xs = np.vstack([Xs, T_last[None, : Xs.shape[1]]])
+            Xu = np.vstack([Xu, T_last[None, Xs.shape[1]:]])
+        return dict(A=A, B=B, Cw=Cw, x_ref=x_ref, Xs=np.ascontiguousarray(Xs),
+                    Xu=np.ascontiguousarray(Xu), ip=ip, key=None, Pf=None, P=None)
+
+    def _terminal_weight(self) -> np.ndarray:
+        """The terminal weight of the config in force (the DARE is solved when weights change)."""
+        cfg, term = self._cfg, self._terminal
+        key = (cfg.w_q, cfg.w_u10, cfg.w_tau, cfg.terminal_r)
+        if term["key"] != key:
+            Cw = term["Cw"]
+            Q0 = cfg.w_q * np.outer(Cw[0], Cw[0]) + cfg.w_u10 * np.outer(Cw[1], Cw[1])
+            if cfg.terminal_cost == "lqr_moves":
+                Q0[-1, -1] += cfg.w_tau           # the held torque's stage weight
+            Pf, P = terminal_lqr_weight(term["A"], term["B"], Q0, cfg.terminal_r)
+            Pf.setflags(write=False)
+            P.setflags(write=False)
+            term.update(key=key, Pf=Pf, P=P)
+        return term["Pf"]
 
     def _build_qp(self) -> None:
         """Cost, constraint rows and bound constants of the QP from the config.
@@ -649,17 +734,9 @@ class MpcController:
         g_r = -cfg.w_q * Tq.sum(axis=0)
         term = self._terminal
         if term is not None:
-            # (x_N - x_ref r)^T Pf (x_N - x_ref r), x_N = Xs s + Xu dU: constant in H, linear
-            # in s and r in the gradient (the same per-step product as without it)
-            key = (cfg.w_q, cfg.w_u10, cfg.w_tau, cfg.terminal_r)
-            if term["key"] != key:
-                Pf, P = terminal_lqr_weight(term["Ap"], term["Bp"], term["Cw"],
-                                            np.array([cfg.w_q, cfg.w_u10]),
-                                            cfg.terminal_r + cfg.w_tau)
-                Pf.setflags(write=False)
-                P.setflags(write=False)
-                term.update(key=key, Pf=Pf, P=P)
-            XuP = cfg.terminal_scale * (term["Xu"].T @ term["Pf"])
+            # (x_N - x_ref r)^T Pf (x_N - x_ref r) with x_N = Xs s + Xu dU: a constant Hessian
+            # term and a gradient linear in s and r, i.e. the same per-step product as without
+            XuP = cfg.terminal_scale * (term["Xu"].T @ self._terminal_weight())
             H = H + XuP @ term["Xu"]
             H = 0.5 * (H + H.T)
             G = G + XuP @ term["Xs"]

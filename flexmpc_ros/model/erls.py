@@ -18,8 +18,11 @@ the inertia force on the full elastic vector ``u_f = [u, 0]`` (the crank rotatio
 and the equations are, on the free elastic rows and on the q row,
 
 .. math::
-    f_{in} + (\alpha M + \beta K)\dot u_f + K u_f = 0, \qquad
+    f_{in} + (\alpha M + \beta K)\dot u_f + K u_f = e_A \tau, \qquad
     S^T (f_{in} + \alpha M \dot u_f) + J_m \ddot q = \tau
+
+where ``e_A`` selects the row of the hub rotation ``uA`` when it is elastic (the motor torque
+does virtual work on the hub angle ``q + uA``) and is zero when ``uA`` is the zeroed coordinate.
 
 The ``q''``-proportional part of ``M_C u`` is kept on the left-hand side, so this is the explicit
 ODE ``x' = f(x, tau)`` with ``x = [u', q', u, q]``.
@@ -36,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flexmpc_ros.model.elements import erls_local_matrices, transform
-from flexmpc_ros.model.kinematics import DeadPointError, LinkAngles, link_angles
+from flexmpc_ros.model.kinematics import DeadPointError, LinkAngles, dead_point_angle, link_angles
 from flexmpc_ros.model.linear import LinearSystem
 from flexmpc_ros.params import PlantParams
 
@@ -229,11 +232,20 @@ class ErlsModel:
         self._rot_rows = np.array(sorted(mesh.rotations))
         self._rot_link = np.array([mesh.rotations[r] for r in self._rot_rows])
         self._zero_by = p.erls_zeroed == "B_y"
+        #: the crank swings within |q| < this (link_angles itself is 2 pi-periodic)
+        self._q_dead = dead_point_angle(p.L1, p.L2, p.L3, p.L4)
+        #: generalized force of a unit motor torque on z = [u, q]: the torque acts on the hub
+        #: rotation q + uA, so it enters the q row and, when uA is elastic, the uA row
+        self.input_vector = np.zeros(n + 1)
+        self.input_vector[n] = 1.0
         #: index in z = [u, q] of the hub rotation uA, or None when uA is the zeroed coordinate
         self.i_uA = mesh.index.get("uA")
+        if self.i_uA is not None:
+            self.input_vector[self.i_uA] = 1.0
         self.i_u9 = mesh.index["u9"]
         self.i_u10 = mesh.index["u10"]
         self.i_q = n  # q within z = [u, q]
+        self._weights = np.zeros((4, 60))
         # work arrays of frozen_coefficients
         self._frozen_vectors = np.zeros((nf, 4))
         self._row_op = np.zeros((n + 1, nf))
@@ -247,6 +259,11 @@ class ErlsModel:
         With ``erls_zeroed='B_y'`` the ERLS is also singular where the crank is vertical (B's Y
         no longer fixes q); |cos q| below ``COS_BY_MIN`` is refused as well.
         """
+        if self._q_dead is not None and math.isfinite(q) and abs(q) >= self._q_dead:
+            raise DeadPointError(
+                f"q = {q:.6f} rad is beyond the crank's travel (|q| < {self._q_dead:.6f} rad, "
+                f"the dead point)"
+            )
         if self._zero_by and math.isfinite(q) and abs(math.cos(q)) < COS_BY_MIN:
             raise DeadPointError(
                 f"q = {q:.6f} rad: with erls_zeroed='B_y' the ERLS coordinate is singular where "
@@ -284,21 +301,18 @@ class ErlsModel:
     def configuration(self, q: float) -> Configuration:
         """Evaluate every configuration-dependent matrix at crank angle ``q`` [rad]."""
         ang = self.angles(q)
-        th = np.asarray(ang.th)
-        g = np.empty((3, 5))
-        g[:, 0] = 1.0
-        g[:, 1] = np.cos(th)
-        g[:, 2] = np.sin(th)
-        g[:, 3] = np.cos(2 * th)
-        g[:, 4] = np.sin(2 * th)
-        d1 = np.asarray(ang.dth)[:, None]
-        d2 = np.asarray(ang.ddth)[:, None]
-        w = np.zeros((4, 60))
-        w[0, 0:15] = g.ravel()                       # M
-        w[1, 15:30] = g.ravel()                      # K
-        w[2, 30:45] = (g * d1).ravel()               # G1 = sum th' A1
-        w[3, 30:45] = (g * d2).ravel()               # G2 = sum th'' A1 + th'^2 A2
-        w[3, 45:60] = (g * d1 * d1).ravel()
+        gl = []
+        for t in ang.th:                             # basis functions of each link's angle
+            c, sn = math.cos(t), math.sin(t)
+            gl.extend((1.0, c, sn, c * c - sn * sn, 2.0 * sn * c))
+        g = np.array(gl)
+        d1 = np.repeat(ang.dth, 5)
+        w = self._weights                            # rows: M, K, G1, G2 (zeros elsewhere)
+        w[0, 0:15] = g                               # M  = sum_l X_l(th_l)
+        w[1, 15:30] = g                              # K
+        w[2, 30:45] = g * d1                         # G1 = sum th' A1
+        w[3, 30:45] = g * np.repeat(ang.ddth, 5)     # G2 = sum th'' A1 + th'^2 A2
+        w[3, 45:60] = g * d1 * d1
         nf = self.n_full
         mats = (w @ self._basis).reshape(4, nf, nf)
         S, S2 = self.sensitivities(ang)
@@ -338,7 +352,8 @@ class ErlsModel:
         A[n, n] = S @ MS + S @ G1u + p.J_m
         b = np.empty(n + 1)
         b[:n] = -(h + p.alpha * Mdu + p.beta * (K @ duf) + K @ uf)[:n]
-        b[n] = tau - S @ (h + p.alpha * Mdu)
+        b[n] = -S @ (h + p.alpha * Mdu)
+        b += tau * self.input_vector  # the motor torque works on the hub angle q + uA
         return A, b
 
     def f(self, x: np.ndarray, tau: float) -> np.ndarray:
@@ -348,7 +363,7 @@ class ErlsModel:
         n1 = self.n_elastic + 1
         return np.concatenate([acc, x[:n1]])
 
-    def frozen_coefficients(self, x_m: np.ndarray, cfg: Configuration):
+    def frozen_coefficients(self, x_m: np.ndarray, cfg: Configuration, ddq_m: float = 0.0):
         r"""Second-order system tangent to the ERLS equations at the point ``x_m``.
 
         With ``z = [u, q]`` the equations are replaced, over a short interval around ``x_m``, by
@@ -357,7 +372,8 @@ class ErlsModel:
 
         where every configuration-dependent matrix is frozen at ``q_m`` and the velocity
         products (``q'^2``, ``q' u'``, ``q'^2 u``) are replaced by their tangents at
-        ``(q'_m, u'_m, u_m)``; in ``q'' G1 u`` the displacement is frozen at ``u_m``.
+        ``(q'_m, u'_m, u_m)``, and ``q'' G1 u`` by its tangent at ``(q''_m, u_m)``
+        (``ddq_m``: the predicted crank acceleration).
         Full-vector expressions ``X`` enter the free rows as ``X[:n]`` and the q row as
         ``S^T X``; the stiffness-proportional damping and ``K`` only enter the free rows
         (``S^T K = 0``: rigid motion does no strain work).
@@ -377,7 +393,8 @@ class ErlsModel:
         G1V = G1 @ V[:, 2:]              # G1 u'_m, G1 u_m
         G2u = G2 @ V[:, 3]
         MS = MV[:, 0]
-        # inertia ~ M S q'' + M u'' + G1 u_m q'' + h_v q' + (2 q' G1) u' + (q'^2 G2) u + c_full
+        # inertia ~ M S q'' + M u'' + G1 u_m q'' + h_v q' + (2 q' G1) u' + (q'^2 G2 + q''_m G1) u
+        #           + c_full - q''_m G1 u_m
         h_v = 2.0 * (dq * MV[:, 1] + G1V[:, 0] + dq * G2u)
         c_full = -dq * (dq * MV[:, 1] + 2.0 * G1V[:, 0] + 2.0 * dq * G2u)
         R = self._row_op                 # [I_n 0; S^T]: full rows -> (free rows, q row)
@@ -387,8 +404,8 @@ class ErlsModel:
         cols[:, n] = MS + G1V[:, 1]
         cols[:, n + 1: 2 * n + 1] = (2.0 * dq) * G1[:, :n] + p.alpha * M[:, :n]
         cols[:, 2 * n + 1] = h_v
-        cols[:, 2 * n + 2:3 * n + 2] = (dq * dq) * G2[:, :n]
-        cols[:, 3 * n + 2] = c_full
+        cols[:, 2 * n + 2:3 * n + 2] = (dq * dq) * G2[:, :n] + ddq_m * G1[:, :n]
+        cols[:, 3 * n + 2] = c_full - ddq_m * G1V[:, 1]
         out = R @ cols
         Mb = out[:, : n + 1]
         Db = out[:, n + 1: 2 * n + 2].copy()
@@ -491,7 +508,7 @@ class ErlsModel:
         A[:nd, nd:] = -Minv @ Kbar
         A[nd:, :nd] = np.eye(nd)
         B = np.zeros((2 * nd, 1))
-        B[:nd, 0] = Minv[:, -1]
+        B[:nd, 0] = Minv @ self.input_vector
         return LinearSystem(
             A, B, self.output_matrix(q0), np.zeros((2, 1)), None,
             self.state_names, ("tau",), ("q", "u10_local"),

@@ -80,7 +80,7 @@ class FrozenTangentIntegrator:
     """
 
     def __init__(self, model: ErlsModel, n_frozen: int = 1, n_sub: int = 2,
-                 propagator: str = "pade34"):
+                 propagator: str = "pade34", corrector: bool = True):
         if int(n_frozen) < 1 or int(n_sub) < 1:
             raise ValueError(f"n_frozen and n_sub must be >= 1, got {n_frozen}, {n_sub}")
         if propagator not in ("pade34", "expm"):
@@ -89,11 +89,12 @@ class FrozenTangentIntegrator:
         self.n_frozen = int(n_frozen)
         self.n_sub = int(n_sub)
         self.propagator = propagator
+        self.ddq_tangent = True
+        self.corrector = bool(corrector)
         self._poles, self._residues = pade_poles(3, 4)
         nd = model.ndof
         self._acc = np.zeros(nd)
-        self._eq = np.zeros(nd)
-        self._eq[-1] = 1.0
+        self._eq = model.input_vector
 
     def reset(self) -> None:
         """Forget the acceleration history (call whenever the state is set from outside).
@@ -122,23 +123,37 @@ class FrozenTangentIntegrator:
         x_m[nd:] = z0 + 0.5 * H * v0 + 0.125 * H * H * a
         x_m[: nd - 1] = v0[:-1]                       # elastic velocities: too oscillatory
         x_m[nd: 2 * nd - 1] = z0[:-1] + 0.5 * H * v0[:-1]  # to extrapolate with a
+        for _ in range(1 + self.corrector):
+            x1, x_half = self._frozen_pass(x, x_m, a[-1], tau, H)
+            # corrector: the tangent point becomes the computed mid-interval state
+            x_m = x_half
+            a = (x1[:nd] - v0) / H
+        if not np.all(np.isfinite(x1)):
+            raise FloatingPointError("the integration produced a non-finite state")
+        self._acc = a
+        return x1
+
+    def _frozen_pass(self, x, x_m, ddq_m, tau, H):
+        """Integrate the system frozen at ``x_m`` over ``H``; return the end and mid states."""
+        model = self.model
         cfg = model.configuration(x_m[-1])
-        Mb, Db, Kb, c = model.frozen_coefficients(x_m, cfg)
+        Mb, Db, Kb, c = model.frozen_coefficients(x_m, cfg, ddq_m if self.ddq_tangent else 0.0)
         g = tau * self._eq - c
-        h = H / self.n_sub
+        n_sub = max(self.n_sub, 2) if self.corrector else self.n_sub
+        h = H / n_sub
         if self.propagator == "expm":
             P = expm_propagator(Mb, Db, Kb, g, h)
-            for _ in range(self.n_sub):
-                x = P[:, :-1] @ x + P[:, -1]
+            states = [x]
+            for _ in range(n_sub):
+                states.append(P[:, :-1] @ states[-1] + P[:, -1])
         else:
-            x = self._pade_substeps(Mb, Db, Kb, g, h, x)
-        if not np.all(np.isfinite(x)):
-            raise FloatingPointError("the integration produced a non-finite state")
-        self._acc = (x[:nd] - v0) / H
-        return x
+            states = self._pade_substeps(Mb, Db, Kb, g, h, x, n_sub)
+        half = states[n_sub // 2] if n_sub % 2 == 0 else 0.5 * (states[n_sub // 2]
+                                                                + states[n_sub // 2 + 1])
+        return states[-1], half
 
-    def _pade_substeps(self, Mb, Db, Kb, g, h, x):
-        r"""``n_sub`` steps ``x <- R(hZ) x`` by partial fractions.
+    def _pade_substeps(self, Mb, Db, Kb, g, h, x, n_sub):
+        r"""``n_sub`` steps ``x <- R(hZ) x`` by partial fractions; returns all the states.
 
         With ``c = h / z_i`` the term ``(I - hZ/z_i)^{-1} [v; z; 1]`` is
         ``y_v = (Mb + c Db + c^2 Kb)^{-1} (Mb v - c Kb z + c g)``, ``y_z = z + c y_v``.
@@ -151,7 +166,8 @@ class FrozenTangentIntegrator:
             if info != 0:
                 raise FloatingPointError(f"singular propagator matrix (LAPACK info {info})")
             terms.append((cst, 2.0 * ri, lu, piv))
-        for _ in range(self.n_sub):
+        states = [x]
+        for _ in range(n_sub):
             v, z = x[:nd], x[nd:]
             Mbv = Mb @ v
             gKz = g - Kb @ z
@@ -161,7 +177,8 @@ class FrozenTangentIntegrator:
                 xn[:nd] += (r2 * yv).real
                 xn[nd:] += (r2 * (z + cst * yv)).real
             x = xn
-        return x
+            states.append(x)
+        return states
 
 
 def expm_propagator(Mb, Db, Kb, g, h):

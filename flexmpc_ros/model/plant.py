@@ -32,8 +32,9 @@ class PlantEmulator:
         Torque limit, gain error, torque and sensor noise, seed.
     q0_rad : float
         Initial crank angle (at rest, undeformed).
-    n_sub : int
-        Pade sub-steps per period of the integrator (see :mod:`flexmpc_ros.model.integrator`).
+    n_frozen, n_sub, corrector
+        Integrator settings (see :mod:`flexmpc_ros.model.integrator`): frozen-coefficient
+        intervals per period, Pade sub-steps per interval, predictor-corrector on/off.
 
     Attributes
     ----------
@@ -53,12 +54,15 @@ class PlantEmulator:
         params: PlantParams | None = None,
         actuator: ActuatorSensorConfig | None = None,
         q0_rad: float = 0.0,
-        n_sub: int = 1,
+        n_frozen: int = 1,
+        n_sub: int = 2,
+        corrector: bool = True,
     ):
         self.params = params or PlantParams()
         self.actuator = actuator or ActuatorSensorConfig()
         self.model = ErlsModel(self.params)
-        self.integrator = FrozenTangentIntegrator(self.model, n_frozen=1, n_sub=n_sub)
+        self.integrator = FrozenTangentIntegrator(self.model, n_frozen=n_frozen, n_sub=n_sub,
+                                                  corrector=corrector)
         self.nstates = self.model.nstates
         self.q0_rad = float(q0_rad)
         self.reset()

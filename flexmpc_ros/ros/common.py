@@ -107,6 +107,18 @@ def qos_from_dict(d: Mapping) -> QoSProfile:
     return QoSProfile(**kwargs)
 
 
+#: History depth of the publishers of the 1 kHz topics: one second of messages, so that a
+#: reliable subscriber that stalls (the recorder, on a loaded machine) gets every message
+#: resent instead of losing what a depth of 10 (10 ms) would have overwritten. Subscribers of
+#: the control path keep the table's depth (they only want the newest).
+PUBLISHER_DEPTH = 1000
+
+
+def pub_qos(topic: str) -> QoSProfile:
+    """QoS of a node's publisher of a per-period topic: the table's, depth ``PUBLISHER_DEPTH``."""
+    return qos(topic, depth=PUBLISHER_DEPTH)
+
+
 def qos(topic: str, depth: int | None = None) -> QoSProfile:
     """The QoS of a project topic (design.md's table), optionally with another depth."""
     d = default_qos(topic)
@@ -222,10 +234,16 @@ class Diagnostics:
         self.name = node.get_fully_qualified_name().lstrip("/")
         self.hardware_id = f"flexmpc_ros pid {os.getpid()}"
         self._pub = node.create_publisher(DiagnosticArray, T.DIAGNOSTICS, qos(T.DIAGNOSTICS))
-        self._timer = node.create_timer(
-            float(period_s), self.publish, clock=Clock(clock_type=ClockType.STEADY_TIME)
-        )
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timer = node.create_timer(float(period_s), self.publish, clock=steady)
+        self._last_endpoints: dict[str, int] | None = None
+        if endpoints is not None:  # report a change of the graph at once (the launcher waits)
+            self._watch = node.create_timer(0.02, self._check_endpoints, clock=steady)
         self.published = 0
+
+    def _check_endpoints(self) -> None:
+        if self._endpoints() != self._last_endpoints:
+            self.publish()
 
     def publish(self) -> None:
         """Publish the node's status now."""
@@ -237,7 +255,8 @@ class Diagnostics:
         st.hardware_id = self.hardware_id
         kv = [KeyValue(key=k, value=fmt(v)) for k, v in values.items()]
         if self._endpoints is not None:
-            kv += [KeyValue(key=f"matched {k}", value=str(v)) for k, v in self._endpoints().items()]
+            self._last_endpoints = counts = self._endpoints()
+            kv += [KeyValue(key=f"matched {k}", value=str(v)) for k, v in counts.items()]
         st.values = kv
         arr = DiagnosticArray()
         arr.header.stamp = self._node.get_clock().now().to_msg()

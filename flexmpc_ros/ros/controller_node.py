@@ -53,6 +53,7 @@ from .common import (
     ReferenceInput,
     Samples,
     endpoint_counts,
+    pub_qos,
     qos,
     run_node,
     state_from_estimate,
@@ -103,8 +104,8 @@ class ControllerBase(FlexNode):
     def _setup_common(self, input_topic: str):
         self.cmd_codec = JointStateCodec(T.COMMAND_NAMES)
         qo = common.QOS_OVERRIDES()
-        self.pub_cmd = self.create_publisher(JointState, T.TORQUE_COMMAND, qos(T.TORQUE_COMMAND),
-                                             qos_overriding_options=qo)
+        self.pub_cmd = self.create_publisher(
+            JointState, T.TORQUE_COMMAND, pub_qos(T.TORQUE_COMMAND), qos_overriding_options=qo)
         self.reference = ReferenceInput(self, self._on_reference)
         self.sub_in = self.create_subscription(
             JointState, input_topic, self._on_input, qos(input_topic), raw=True,

@@ -99,7 +99,7 @@ def _try_lock(domain_id: int) -> int | None:
 
 
 def lease_domain(domain_id: int | None = None, candidates: Iterable[int] = range(1, 101),
-                 probe_s: float = 0.5) -> DomainLease:
+                 probe_s: float = 0.3) -> DomainLease:
     """Lease a domain id: the given one (locked, no probe), or the first free candidate.
 
     A candidate is free when its lock file can be locked and, with the lock held, no node is
@@ -624,6 +624,7 @@ class RunResult:
     exit_codes: dict[str, int | None]
     log_dir: str
     plant_status: dict = field(default_factory=dict)
+    fault: str | None = None  # the plant's fault (dead point ...) when the run ended early
 
     @property
     def steps_per_wall_s(self) -> float | None:
@@ -710,6 +711,9 @@ def run_graph(
     launcher = None
     ok = False
     try:
+        # the launcher's participant first: discovery then finds every node as it comes up
+        stamp = 0 if mode == "lockstep" else time.time_ns()
+        launcher = _Launcher(lease.domain_id, discovery, scenario.q_ref_rad, stamp)
         for name in nodes:
             values = node_parameters(scenario, name, mode, str(bag), overrides, metadata)
             pfile = write_params_file(logs / f"{name}.params.yaml", values)
@@ -718,8 +722,6 @@ def run_graph(
                 if n == name and key.startswith("qos_overrides."):
                     argv += ["-p", f"{key}:={value}"]
             procs.start(name, argv)
-        stamp = 0 if mode == "lockstep" else time.time_ns()
-        launcher = _Launcher(lease.domain_id, discovery, scenario.q_ref_rad, stamp)
 
         # ---- wait until connected
         expected = expected_matches(scenario.controller, mode)
@@ -755,16 +757,21 @@ def run_graph(
                 raise LaunchError(
                     f"plant did not finish within {run_timeout_s:g} s; logs in {logs}")
         wall_s = time.monotonic() - t_run
-        if plant.poll() != 0:
+        from .plant_node import EXIT_PLANT_FAULT
+
+        if plant.poll() not in (0, EXIT_PLANT_FAULT):
             raise LaunchError(
                 f"plant exited with status {plant.poll()}:\n{plant.stderr_tail()}")
-        launcher.spin(0.2)  # the plant's last status
+        t_wait = time.monotonic()
+        while (launcher.status.get("plant", {}).get("values", {}).get("state")
+               not in ("finished", "fault") and time.monotonic() - t_wait < 1.0):
+            launcher.spin(0.05)  # the plant's last status
         plant_status = dict(launcher.status.get("plant", {}).get("values", {}))
 
         # ---- stop: controllers first, the recorder last (it drains and closes the file)
         codes = procs.stop([n for n in nodes if n not in ("plant", "recorder")], grace_s=5.0)
         codes.update(procs.stop(["recorder"], grace_s=10.0))
-        codes["plant"] = plant.poll()
+        codes["plant"] = 0 if plant.poll() == EXIT_PLANT_FAULT else plant.poll()
         if codes.get("recorder") != 0:
             raise LaunchError(
                 f"recorder exited with status {codes.get('recorder')}:\n"
@@ -775,8 +782,10 @@ def run_graph(
             raise LaunchError(f"{name} exited with status {bad[name]}:\n"
                               f"{procs.procs[name].stderr_tail()}")
         ok = True
+        codes["plant"] = plant.poll()
         return RunResult(str(bag), lease.domain_id, mode, scenario.controller, wall_s,
-                         connect_s, codes, str(logs), plant_status)
+                         connect_s, codes, str(logs), plant_status,
+                         plant_status.get("fault") if plant.poll() == EXIT_PLANT_FAULT else None)
     finally:
         procs.stop_all()
         if launcher is not None:

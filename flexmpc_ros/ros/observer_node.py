@@ -47,6 +47,7 @@ from .common import (
     RateMeter,
     Samples,
     endpoint_counts,
+    pub_qos,
     qos,
     run_node,
     wall_ns,
@@ -85,8 +86,8 @@ class ObserverNodeConfig:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ObserverNodeConfig.{n} must be a positive number, got {v!r}")
         if self.input_delay_steps not in (0, 1):
-            raise ValueError(
-                f"ObserverNodeConfig.input_delay_steps must be 0 or 1, got {self.input_delay_steps}")
+            raise ValueError("ObserverNodeConfig.input_delay_steps must be 0 or 1, got "
+                             f"{self.input_delay_steps}")
 
 
 class ObserverNode(FlexNode):
@@ -113,8 +114,8 @@ class ObserverNode(FlexNode):
         self.est_codec = JointStateCodec(self.est_names)
 
         qo = common.QOS_OVERRIDES()
-        self.pub_est = self.create_publisher(JointState, T.STATE_ESTIMATE, qos(T.STATE_ESTIMATE),
-                                             qos_overriding_options=qo)
+        self.pub_est = self.create_publisher(
+            JointState, T.STATE_ESTIMATE, pub_qos(T.STATE_ESTIMATE), qos_overriding_options=qo)
         self.sub_meas = self.create_subscription(
             JointState, T.MEASUREMENT, self._on_measurement, qos(T.MEASUREMENT), raw=True,
             qos_overriding_options=qo)

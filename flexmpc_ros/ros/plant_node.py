@@ -73,6 +73,7 @@ from .common import (
     RateMeter,
     Samples,
     endpoint_counts,
+    pub_qos,
     qos,
     run_node,
     wall_ns,
@@ -82,6 +83,9 @@ from .params import ConfigParameters, ScenarioParameters
 MODES = ("lockstep", "realtime")
 START_MODES = ("auto", "trigger")
 MISSING_POLICIES = ("zero", "hold")
+#: Exit status after the emulated mechanism left its valid range (dead point): the run ended
+#: early for physical reasons (as ``flexmpc simulate``, which then exits 1).
+EXIT_PLANT_FAULT = 3
 REFUSAL_REASONS = ("malformed", "wrong_name", "wrong_size", "non_finite", "future",
                    "unknown_stamp", "stale")
 _CLOCK = struct.Struct("<iI")
@@ -123,9 +127,9 @@ class PlantNodeConfig:
     max_command_age_s: float = field(default=0.05, metadata={
         "doc": "realtime: refuse commands answering measurements older than this (stale)",
         "unit": "s", "min": 1e-3, "max": 60.0})
-    linger_s: float = field(default=2.0, metadata={
+    linger_s: float = field(default=0.5, metadata={
         "doc": "at the end, wait at most this long for subscribers to acknowledge the last "
-        "messages", "unit": "s", "min": 0.0, "max": 60.0})
+        "messages (reliable QoS)", "unit": "s", "min": 0.0, "max": 60.0})
     diagnostics_period_s: float = field(default=0.2, metadata={
         "doc": "period of the /diagnostics status (wall time)", "unit": "s", "min": 0.01,
         "max": 60.0})
@@ -170,12 +174,12 @@ class PlantNode(FlexNode):
         self.state_codec = JointStateCodec(content.plant_state_names(self.model))
         self.cmd_codec = JointStateCodec(T.COMMAND_NAMES)
         qo = common.QOS_OVERRIDES()
-        self.pub_meas = self.create_publisher(JointState, T.MEASUREMENT, qos(T.MEASUREMENT),
+        self.pub_meas = self.create_publisher(JointState, T.MEASUREMENT, pub_qos(T.MEASUREMENT),
                                               qos_overriding_options=qo)
-        self.pub_state = self.create_publisher(JointState, T.PLANT_STATE, qos(T.PLANT_STATE),
+        self.pub_state = self.create_publisher(JointState, T.PLANT_STATE, pub_qos(T.PLANT_STATE),
                                                qos_overriding_options=qo)
         self.pub_applied = self.create_publisher(
-            JointState, T.APPLIED_COMMAND, qos(T.APPLIED_COMMAND), qos_overriding_options=qo)
+            JointState, T.APPLIED_COMMAND, pub_qos(T.APPLIED_COMMAND), qos_overriding_options=qo)
         self.pub_clock = self.create_publisher(Clock, T.CLOCK, qos(T.CLOCK)) \
             if not self.realtime else None
         self.sub_cmd = self.create_subscription(
@@ -447,16 +451,24 @@ class PlantNode(FlexNode):
         if self.state in ("finished", "fault"):
             return
         self.state = "fault" if self.fault else "finished"
+        if self.fault and not self.stop_requested:
+            self.exit_code = EXIT_PLANT_FAULT
         self.t_end_wall = time.perf_counter()
         if self._tick_timer is not None:
             self._tick_timer.cancel()
         self.waiting_stamp = None
         self.diagnostics.publish()
         self.get_logger().info(self._summary())
+        t0 = time.perf_counter()
         deadline = Duration(seconds=self.cfg.linger_s)
-        for pub in (self.pub_meas, self.pub_state, self.pub_applied):
-            pub.wait_for_all_acked(deadline)
-        self.diagnostics.wait_delivered(self.cfg.linger_s)
+        pubs = {T.MEASUREMENT: self.pub_meas, T.PLANT_STATE: self.pub_state,
+                T.APPLIED_COMMAND: self.pub_applied}
+        not_acked = [t for t, pub in pubs.items() if not pub.wait_for_all_acked(deadline)]
+        if not self.diagnostics.wait_delivered(self.cfg.linger_s):
+            not_acked.append(T.DIAGNOSTICS)
+        self.get_logger().info(
+            f"last messages acknowledged after {time.perf_counter() - t0:.3f} s" if not not_acked
+            else f"not acknowledged within {self.cfg.linger_s:g} s on {not_acked}")
         self.finished = True
 
     def request_stop(self) -> None:

@@ -180,6 +180,7 @@ class RecorderNode(FlexNode):
         clock = self.get_clock()
         bag = self.bag
         counts = self.counts
+        data_topic = topic != T.DIAGNOSTICS  # the quiet check after a stop ignores statuses
 
         def on_message(data: bytes) -> None:
             if self.write_error is not None:
@@ -198,8 +199,10 @@ class RecorderNode(FlexNode):
                 self.bad_stamps += 1
                 return
             counts[topic] += 1
-            self._last_msg = time.monotonic()
-            self._rate.tick(self._last_msg)
+            now = time.monotonic()
+            if data_topic:
+                self._last_msg = now
+            self._rate.tick(now)
 
         return on_message
 

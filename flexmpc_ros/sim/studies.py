@@ -48,13 +48,14 @@ class ImpulseResult:
     def errors(self) -> dict:
         """Error figures (paper, Figs. 4 and 6).
 
-        ``q_err_pct``: ``|q_nl - q_lin| / |q_nl - q0|`` in % (the error relative to the angle
-        travelled), reported as its maximum while the crank is within 40 deg of q0 and beyond
-        the first 10 ms (where the travelled angle is still near zero); ``u10`` errors are given
+        ``q_err_pct``: ``|q_nl - q_lin|`` relative to the largest angle travelled so far,
+        ``max_{s <= t} |q_nl(s) - q0|``, in %; reported as its maximum while the crank is
+        within 40 deg of q0, from 10 ms on (the hub angle first swings back and forth with the
+        crank's wind-up, so the instantaneous travel passes through zero). ``u10`` errors are
         absolute and relative to the peak of ``|u10|``.
         """
         q0 = self.q_nonlinear[0]
-        travel = np.abs(self.q_nonlinear - q0)
+        travel = np.maximum.accumulate(np.abs(self.q_nonlinear - q0))
         dq = np.abs(self.q_nonlinear - self.q_linear)
         du = np.abs(self.u10_nonlinear - self.u10_linear)
         peak_u = float(np.max(np.abs(self.u10_nonlinear)))
@@ -109,7 +110,7 @@ def impulse_response(
     lin = model.linearize(q0_rad).discretize(dt_s)
     tau = np.zeros(N + 1)
     tau[:n_pulse] = torque_nm
-    integ = FrozenTangentIntegrator(model, n_sub=n_sub)
+    integ = FrozenTangentIntegrator(model, n_sub=n_sub)  # corrector on (the emulator default)
     x = np.zeros(model.nstates)
     x[-1] = q0_rad
     xl = np.zeros(model.nstates)          # deviation from the rest point

@@ -1,0 +1,178 @@
+"""The ROS 2 graph as processes: lockstep runs equal the in-process simulation, a realtime run
+keeps its deadlines, replays reproduce recordings. Each run leases its own domain id."""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from flexmpc_ros.analysis.runs import response_series, run_metrics  # noqa: E402
+from flexmpc_ros.recording import topics as T  # noqa: E402
+from flexmpc_ros.recording.reader import iter_raw_messages, read_run  # noqa: E402
+from flexmpc_ros.ros import launcher as L  # noqa: E402
+from flexmpc_ros.sim.closedloop import Scenario, simulate  # noqa: E402
+
+pytestmark = pytest.mark.ros
+
+TOL = {
+    "metrics": 1e-9,           # lockstep metrics against the in-process simulation
+    "series": 1e-9,            # q, u10_local, torque sample by sample
+    "replay_command_nm": 1e-9,  # offline replay against the recorded commands
+    "replay_estimate": 1e-9,
+    # realtime on this shared 2-core machine: loose floors that still catch a broken loop
+    "realtime_on_time_min": 0.5,
+    "realtime_latency_median_max_us": 5000.0,
+}
+DURATION_S = 0.5
+
+
+def _compare_metrics(got: dict, want: dict) -> None:
+    for key, ref in want.items():
+        v = got[key]
+        if ref is None or isinstance(ref, bool):
+            assert v == ref, (key, v, ref)
+        else:
+            assert math.isclose(v, ref, rel_tol=TOL["metrics"], abs_tol=TOL["metrics"]), (
+                key, v, ref)
+
+
+def _run(tmp_path_factory, scenario, mode="lockstep", **kw):
+    d = tmp_path_factory.mktemp(f"{scenario.controller}_{mode}")
+    res = L.run_graph(scenario, mode=mode, bag=d / "run.mcap", **kw)
+    return res, read_run(res.bag)
+
+
+@pytest.fixture(scope="module")
+def lockstep_mpc(tmp_path_factory):
+    sc = Scenario(controller="mpc", duration_s=DURATION_S)
+    res, run = _run(tmp_path_factory, sc)
+    return sc, res, run
+
+
+def test_lockstep_mpc_topics_and_counts(lockstep_mpc):
+    sc, res, run = lockstep_mpc
+    n = sc.n_plant_steps
+    counts = {t: info.count for t, info in run.topics.items()}
+    assert counts[T.MEASUREMENT] == n
+    assert counts[T.STATE_ESTIMATE] == n
+    assert counts[T.TORQUE_COMMAND] == n
+    assert counts[T.APPLIED_COMMAND] == n
+    assert counts[T.PLANT_STATE] == n + 1          # the final state too
+    assert counts[T.CLOCK] == n
+    assert counts[T.REFERENCE] == 1
+    assert counts[T.DIAGNOSTICS] > 0
+    assert not run.truncated and run.decode_errors == 0
+    assert run.metadata["mode"] == "lockstep" and run.metadata["controller"] == "mpc"
+    # every command answers the measurement with its stamp
+    np.testing.assert_array_equal(np.sort(run.joint(T.TORQUE_COMMAND).stamp_ns),
+                                  np.sort(run.joint(T.MEASUREMENT).stamp_ns))
+    # the plant neither missed nor refused anything
+    plant = res.plant_status
+    assert int(plant["missed_commands"]) == 0 and int(plant["steps"]) == n
+    assert all(int(v) == 0 for k, v in plant.items() if k.startswith("refused_"))
+    assert set(res.exit_codes.values()) == {0}
+
+
+def test_lockstep_mpc_equals_inprocess(lockstep_mpc):
+    sc, _res, run = lockstep_mpc
+    ref = simulate(sc)
+    _compare_metrics(run_metrics(run), ref.metrics)
+    s = response_series(run)
+    np.testing.assert_allclose(s["q_rad"], ref.q_rad, rtol=0, atol=TOL["series"])
+    np.testing.assert_allclose(s["u10_m"], ref.u10_local_m, rtol=0, atol=TOL["series"])
+    np.testing.assert_allclose(s["tau_nm"], ref.tau_nm, rtol=0, atol=TOL["series"])
+    cmd = run.joint(T.TORQUE_COMMAND)
+    o = np.argsort(cmd.stamp_ns)
+    np.testing.assert_allclose(cmd.effort[o, 0], ref.tau_cmd_nm, rtol=0, atol=TOL["series"])
+
+
+def test_lockstep_pid_and_mpc_100hz_equal_inprocess(tmp_path_factory):
+    for sc in (Scenario(controller="pid", duration_s=DURATION_S),
+               Scenario(controller="mpc", duration_s=DURATION_S, control_dt_s=0.01)):
+        res, run = _run(tmp_path_factory, sc)
+        ref = simulate(sc)
+        _compare_metrics(run_metrics(run), ref.metrics)
+        counts = {t: info.count for t, info in run.topics.items()}
+        assert counts[T.MEASUREMENT] == sc.n_plant_steps // sc.ticks_per_control
+        assert counts[T.PLANT_STATE] == sc.n_plant_steps + 1
+        s = response_series(run)
+        np.testing.assert_allclose(s["q_rad"], ref.q_rad, rtol=0, atol=TOL["series"])
+
+
+def test_realtime_mpc_keeps_deadlines(tmp_path_factory):
+    sc = Scenario(controller="mpc", duration_s=2.0)
+    res, run = _run(tmp_path_factory, sc, mode="realtime")
+    m = run_metrics(run)
+    counts = {t: info.count for t, info in run.topics.items()}
+    assert counts[T.APPLIED_COMMAND] == sc.n_plant_steps
+    assert counts[T.MEASUREMENT] == sc.n_plant_steps
+    assert m["messages_lost"] == 0
+    assert m["on_time_fraction"] >= TOL["realtime_on_time_min"], m
+    assert m["latency_median_us"] <= TOL["realtime_latency_median_max_us"], m
+    assert m["stable"]
+    # the stamps are the plant's wall-clock ticks
+    st = run.joint(T.MEASUREMENT).stamp_ns
+    assert abs(st[0] * 1e-9 - time.time()) < 600
+    print(f"\nrealtime 2 s: on time {m['on_time_fraction']:.4f}, latency median "
+          f"{m['latency_median_us']:.0f} us, p99 {m['latency_p99_us']:.0f} us, late "
+          f"{m['late_commands']}, lost {m['messages_lost']}, tick gaps {m['plant_tick_gaps']}")
+
+
+def test_offline_replay_reproduces_the_recorded_run(lockstep_mpc, tmp_path):
+    from flexmpc_ros.ros.replay import replay_offline
+
+    _sc, res, run = lockstep_mpc
+    out = replay_offline(res.bag, "mpc", tmp_path / "replayed.mcap")
+    assert out["measurements"] == len(run.joint(T.MEASUREMENT))
+    assert out["compared_commands"] == out["measurements"]
+    assert out["max_abs_diff_command_nm"] <= TOL["replay_command_nm"]
+    assert out["max_abs_diff_estimate"] <= TOL["replay_estimate"]
+    rep = read_run(tmp_path / "replayed.mcap")
+    assert rep.topics["/flexmpc/replay/torque_command"].count == out["measurements"]
+    assert rep.topics[T.MEASUREMENT].count == run.topics[T.MEASUREMENT].count
+    assert rep.metadata["replay_through"] == "mpc"
+    obs = replay_offline(res.bag, "observer", tmp_path / "obs.mcap")
+    assert obs["max_abs_diff_estimate"] <= TOL["replay_estimate"]
+    assert "/flexmpc/replay/torque_command" not in obs["outputs"]
+
+
+def test_online_replay_is_recorded_again(lockstep_mpc, tmp_path):
+    """flexmpc replay publishes the raw messages; a recorder on the same domain gets them all."""
+    _sc, res, _run = lockstep_mpc
+    with L.lease_domain() as lease:
+        env = L.child_env(lease.domain_id)
+        bag = tmp_path / "again.mcap"
+        topics = [T.MEASUREMENT, T.TORQUE_COMMAND]
+        rec = subprocess.Popen(
+            [sys.executable, "-m", "flexmpc_ros.ros.recorder_node", "--ros-args",
+             "-p", f"path:={bag}", "-p", f"topics:={','.join(topics)}"],
+            env=env, stderr=subprocess.PIPE, start_new_session=True)
+        try:
+            cli = subprocess.run(
+                [sys.executable, "-m", "flexmpc_ros.cli", "replay", res.bag, "--rate", "4",
+                 "--topics", *topics, "--wait-for-subscribers", "20", "--delay", "0.5",
+                 "--json"],
+                env=env, capture_output=True, text=True, timeout=60)
+            assert cli.returncode == 0, cli.stderr
+            import json
+
+            summary = json.loads(cli.stdout)
+            assert summary["messages"] == 2 * DURATION_S * 1000
+            # a 0.5 s recording at rate 4 plays in about 0.125 s
+            assert summary["wall_s"] < 0.125 + 0.5
+            time.sleep(0.5)
+        finally:
+            os.killpg(rec.pid, signal.SIGINT)
+            _, err = rec.communicate(timeout=20)
+        assert rec.returncode == 0, err.decode()
+    orig = {(m.topic, m.data) for m in iter_raw_messages(res.bag, topics)}
+    again = {(m.topic, m.data) for m in iter_raw_messages(bag)}
+    assert again == orig
