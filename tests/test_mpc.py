@@ -10,8 +10,10 @@ from dataclasses import fields
 
 import numpy as np
 import pytest
+import scipy.linalg
 
-from flexmpc_ros.control.mpc import MpcConfig, MpcController, MpcResult
+from flexmpc_ros.control.mpc import (MpcConfig, MpcController, MpcResult, plant_state_indices,
+                                     rest_state, terminal_lqr_weight)
 from flexmpc_ros.model.linear import LinearSystem
 
 TOL = {
@@ -25,6 +27,10 @@ TOL = {
     "soft_u10_rel": 2e-2,  # closed-loop |u10| above a feasible soft limit, relative
     "slack_match_rad": 1e-4,  # reported slack vs largest predicted violation
     "same_solution_nm": 1e-6,  # two controllers solving the same QP
+    "terminal_rel": 1e-6,  # terminal weight vs scipy's DARE on the toy (regularization 1e-12)
+    "psd_rel": 1e-12,  # smallest eigenvalue of a PSD weight, relative to the largest
+    "lqr_gain_nm": 1e-5,  # first move with the terminal cost vs the infinite-horizon LQR
+    "rest_state": 1e-12,  # least-norm rest state vs its closed form
 }
 
 J_KGM2 = 0.026  # reflected crank inertia of the real plant (spec/model.md)
@@ -83,8 +89,18 @@ def simulate_plan(sys, x0, tau_prev, dtau, hp, delay=False):
     return np.array(ys)
 
 
+#: Cost for the toy tests of limits, soft constraints, fallback and delay: the paper's cost
+#: (no terminal cost) with a lively move weight. The defaults are tuned for the flexible
+#: four-bar (a +-30 % model mismatch to survive); the terminal cost has its own section below.
+TOY_WEIGHTS = dict(w_u10=3.0e3, w_dtau=1.0e-3, terminal_cost="none")
+
+
+def toy_config(**kw) -> MpcConfig:
+    return MpcConfig(**{**TOY_WEIGHTS, **kw})
+
+
 def tight(**kw) -> MpcConfig:
-    base = dict(eps_abs=1e-10, eps_rel=1e-10, max_iter=20000, polish=True)
+    base = dict(TOY_WEIGHTS, eps_abs=1e-10, eps_rel=1e-10, max_iter=20000, polish=True)
     base.update(kw)
     return MpcConfig(**base)
 
@@ -113,6 +129,10 @@ def test_config_fields_carry_doc_and_unit_and_defaults_are_the_paper():
     (dict(delay_steps=2), "delay_steps must be <= 1"),
     (dict(polish=1), "polish must be a bool"),
     (dict(q_output=""), "q_output must be a non-empty string"),
+    (dict(terminal_cost="quadratic"), "terminal_cost must be one of"),
+    (dict(terminal_scale=-1.0), "terminal_scale must be >= 0"),
+    (dict(terminal_r=0.0), "terminal_r must be > 0"),
+    (dict(n_plant_states=-1), "n_plant_states must be >= 0"),
     (dict(w_q=0.0, w_u10=0.0, w_dtau=1e-300, w_tau=0.0), None),
 ])
 def test_config_validation(kw, match):
@@ -165,8 +185,8 @@ def _closed_form_gain(sys, cfg):
 
 def test_unconstrained_step_equals_closed_form_gain():
     sys = toy_system()
-    cfg = tight(tau_max_nm=1e6, dtau_max_nm=1e6, w_tau=1e-3)
-    K = _closed_form_gain(sys, cfg)
+    cfg = tight(tau_max_nm=1e6, dtau_max_nm=1e6, w_tau=1e-3, terminal_cost="none")
+    K = _closed_form_gain(sys, cfg)  # without terminal cost (with: see the terminal section)
     ctrl = MpcController(sys, cfg)
     rng = np.random.default_rng(1)
     for _ in range(5):
@@ -197,19 +217,19 @@ def test_outputs_are_found_by_name_not_position():
 
 def test_reference_tracking_converges_and_vibration_weight_kills_the_mode():
     sys = toy_system()
-    xs, taus, results = closed_loop(MpcController(sys, MpcConfig()), sys, 0.3, 1500)
+    xs, taus, results = closed_loop(MpcController(sys, toy_config()), sys, 0.3, 1500)
     assert not any(r.fallback for r in results)
     assert abs(xs[-1, 0] - 0.3) < TOL["track_rad"]
     assert np.max(np.abs(xs[-300:, 2])) < TOL["residual_u10_m"]
     # without the u10 weight the lightly damped mode is left ringing
-    xs0, _, _ = closed_loop(MpcController(sys, MpcConfig(w_u10=0.0)), sys, 0.3, 1500)
+    xs0, _, _ = closed_loop(MpcController(sys, toy_config(w_u10=0.0)), sys, 0.3, 1500)
     assert np.max(np.abs(xs0[-300:, 2])) > 100 * np.max(np.abs(xs[-300:, 2]))
 
 
 def test_torque_never_exceeds_its_limit():
     sys = toy_system()
     for tau_max in (5.0, 0.3):
-        ctrl = MpcController(sys, MpcConfig(tau_max_nm=tau_max))
+        ctrl = MpcController(sys, toy_config(tau_max_nm=tau_max))
         _, taus, results = closed_loop(ctrl, sys, 2.0, 400)
         assert np.all(np.isfinite(taus))
         assert np.max(np.abs(taus)) <= tau_max + TOL["limit_nm"]
@@ -220,7 +240,7 @@ def test_torque_never_exceeds_its_limit():
 def test_torque_move_limit_is_honoured():
     sys = toy_system()
     dtau_max = 0.05
-    ctrl = MpcController(sys, MpcConfig(dtau_max_nm=dtau_max))
+    ctrl = MpcController(sys, toy_config(dtau_max_nm=dtau_max))
     _, taus, results = closed_loop(ctrl, sys, 0.5, 400)
     moves = np.diff(np.concatenate([[0.0], taus]))
     assert np.max(np.abs(moves)) <= dtau_max + TOL["limit_nm"]
@@ -229,7 +249,7 @@ def test_torque_move_limit_is_honoured():
 
 
 def test_previous_torque_beyond_the_limit_returns_to_the_nearest_limit():
-    ctrl = MpcController(toy_system(), MpcConfig(tau_max_nm=5.0, dtau_max_nm=0.5))
+    ctrl = MpcController(toy_system(), toy_config(tau_max_nm=5.0, dtau_max_nm=0.5))
     res = ctrl.step(np.zeros(4), 0.0, u_prev_nm=8.0)
     assert not res.fallback
     assert res.tau_nm == pytest.approx(5.0, abs=TOL["active_nm"])
@@ -237,7 +257,7 @@ def test_previous_torque_beyond_the_limit_returns_to_the_nearest_limit():
 
 
 def test_default_previous_torque_is_the_last_command():
-    ctrl = MpcController(toy_system(), MpcConfig(dtau_max_nm=0.1))
+    ctrl = MpcController(toy_system(), toy_config(dtau_max_nm=0.1))
     taus = [ctrl.step(np.zeros(4), 0.5).tau_nm for _ in range(3)]
     assert taus == pytest.approx([0.1, 0.2, 0.3], abs=TOL["active_nm"])
     assert np.max(np.abs(np.diff(np.concatenate([[0.0], taus])))) <= 0.1 + TOL["limit_nm"]
@@ -254,9 +274,9 @@ def test_soft_q_limit_is_honoured_when_feasible():
     # a limit just above the reference caps the overshoot
     sys = toy_system()
     q_max = 0.51
-    free, _, _ = closed_loop(MpcController(sys, MpcConfig()), sys, 0.5, 800)
+    free, _, _ = closed_loop(MpcController(sys, toy_config()), sys, 0.5, 800)
     assert np.max(free[:, 0]) > q_max + 10 * TOL["soft_q_rad"]  # it would overshoot
-    ctrl = MpcController(sys, MpcConfig(q_max_rad=q_max, max_iter=20000))
+    ctrl = MpcController(sys, toy_config(q_max_rad=q_max, max_iter=20000))
     xs, _, results = closed_loop(ctrl, sys, 0.5, 800)
     assert not any(r.fallback for r in results)
     assert np.max(xs[:, 0]) <= q_max + TOL["soft_q_rad"]
@@ -271,7 +291,7 @@ def test_soft_q_limit_is_violated_gracefully_when_infeasible():
     # already past q_max and moving away at 3 rad/s with only 1 N m to brake: the crank must
     # overshoot by at least v^2 J / (2 tau) ~ 0.117 rad more
     q_max = 0.5
-    ctrl = MpcController(toy_system(), MpcConfig(q_max_rad=q_max, tau_max_nm=1.0,
+    ctrl = MpcController(toy_system(), toy_config(q_max_rad=q_max, tau_max_nm=1.0,
                                                  max_iter=4000))
     res = ctrl.step(np.array([0.6, 3.0, 0.0, 0.0]), 0.0)
     assert res.status in ("solved", "solved inaccurate") and not res.fallback
@@ -284,10 +304,10 @@ def test_soft_q_limit_is_violated_gracefully_when_infeasible():
 
 def test_soft_u10_limit_is_honoured_when_feasible():
     sys = toy_system()
-    xs_free, _, _ = closed_loop(MpcController(sys, MpcConfig()), sys, 0.5, 600)
+    xs_free, _, _ = closed_loop(MpcController(sys, toy_config()), sys, 0.5, 600)
     peak = np.max(np.abs(xs_free[:, 2]))
     u10_max = 0.5 * peak
-    ctrl = MpcController(sys, MpcConfig(u10_max_m=u10_max, max_iter=20000))
+    ctrl = MpcController(sys, toy_config(u10_max_m=u10_max, max_iter=20000))
     xs, _, results = closed_loop(ctrl, sys, 0.5, 600)
     assert not any(r.fallback for r in results)
     assert np.max(np.abs(xs[:, 2])) <= u10_max * (1.0 + TOL["soft_u10_rel"])
@@ -299,7 +319,7 @@ def test_soft_u10_limit_is_honoured_when_feasible():
 
 def test_solver_failure_applies_the_shifted_plan_then_asks_for_a_safe_stop():
     sys = toy_system()
-    ctrl = MpcController(sys, MpcConfig(max_consecutive_failures=7, dtau_max_nm=0.05))
+    ctrl = MpcController(sys, toy_config(max_consecutive_failures=7, dtau_max_nm=0.05))
     x = np.zeros(4)
     first = ctrl.step(x, 0.01)
     assert not first.fallback
@@ -328,7 +348,7 @@ def test_solver_failure_applies_the_shifted_plan_then_asks_for_a_safe_stop():
 
 
 def test_time_limit_reached_is_a_failure():
-    ctrl = MpcController(toy_system(), MpcConfig(time_limit_s=1e-9))
+    ctrl = MpcController(toy_system(), toy_config(time_limit_s=1e-9))
     res = ctrl.step(np.array([0.0, 1.0, 0.0, 0.0]), 0.5)
     assert res.fallback and res.status == "run time limit reached"
     assert res.tau_nm == 0.0 and ctrl.n_fallbacks == 1
@@ -341,7 +361,7 @@ def test_time_limit_reached_is_a_failure():
     ([0.0, 0.0, 0.0, 0.0], 0.5, math.inf),
 ])
 def test_non_finite_inputs_fall_back_safely(x, r, u_prev):
-    ctrl = MpcController(toy_system(), MpcConfig(dtau_max_nm=0.1))
+    ctrl = MpcController(toy_system(), toy_config(dtau_max_nm=0.1))
     good = ctrl.step(np.zeros(4), 0.5)
     res = ctrl.step(np.array(x), r, u_prev_nm=u_prev)
     assert isinstance(res, MpcResult)
@@ -390,7 +410,7 @@ def test_weight_change_takes_effect_at_the_next_step():
 
 def test_limit_change_takes_effect_at_the_next_step():
     sys = toy_system()
-    ctrl = MpcController(sys, MpcConfig(max_iter=4000))
+    ctrl = MpcController(sys, toy_config(max_iter=4000))
     assert ctrl.step(np.zeros(4), 1.0).tau_nm == pytest.approx(5.0, abs=TOL["active_nm"])
     ctrl.update_limits(tau_max_nm=0.5)
     tau = ctrl.step(np.zeros(4), 1.0).tau_nm
@@ -419,8 +439,275 @@ def test_delay_model_predicts_the_delayed_plant_and_tracks():
     y_sim = simulate_plan(sys, x, 0.7, res.dtau_plan_nm, cfg.hp, delay=True)
     np.testing.assert_allclose(res.y_pred, y_sim, rtol=0, atol=TOL["closed_form_y"])
     # closed loop on a plant that applies each command one period late
-    ctrl = MpcController(sys, MpcConfig(delay_steps=1))
+    ctrl = MpcController(sys, toy_config(delay_steps=1))
     xs, _, results = closed_loop(ctrl, sys, 0.3, 1500, delay=True)
     assert not any(r.fallback for r in results)
     assert abs(xs[-1, 0] - 0.3) < TOL["track_rad"]
     assert np.max(np.abs(xs[-300:, 2])) < TOL["residual_u10_m"]
+
+
+# ---------------------------------------------------------------- terminal cost
+
+
+def tail_model(sys, form, w_q, w_u10, w_tau=0.0):
+    """The terminal LQ problem written out independently: (A, B, Q0, rest state of q = 1)."""
+    iq, iu = sys.output_index("q"), sys.output_index("u10_local")
+    Q0 = w_q * np.outer(sys.C[iq], sys.C[iq]) + w_u10 * np.outer(sys.C[iu], sys.C[iu])
+    x_ref = np.array([1.0, 0.0, 0.0, 0.0])  # the crank at rest at q = 1, the mode at rest
+    if form == "lqr":
+        return sys.A, sys.B, Q0, x_ref
+    n = sys.nstates
+    A = np.block([[sys.A, sys.B], [np.zeros((1, n)), np.ones((1, 1))]])
+    B = np.vstack([sys.B, [[1.0]]])
+    Q = scipy.linalg.block_diag(Q0, [[w_tau]])
+    return A, B, Q, np.append(x_ref, 0.0)
+
+
+def scipy_tail(A, B, Q0, r):
+    """Terminal weight P - Q0 and LQR gain from scipy's DARE (well conditioned toy)."""
+    P = scipy.linalg.solve_discrete_are(A, B, Q0, np.array([[r]]))
+    K = np.linalg.solve(r + B.T @ P @ B, B.T @ P @ A)
+    return P - Q0, K
+
+
+def plan_end(sys, x0, tau_prev, dtau, hp, delay=False):
+    """State after ``hp`` periods of the plan and the torque held at its end."""
+    hc = len(dtau)
+    cmd = tau_prev + np.cumsum(dtau)
+    u_seq = np.array([cmd[min(i, hc - 1)] for i in range(hp)])
+    if delay:
+        u_seq = np.concatenate([[tau_prev], u_seq[:-1]])
+    x = np.array(x0, dtype=float)
+    for i in range(hp):
+        x = sys.A @ x + sys.B[:, 0] * u_seq[i]
+    return x, cmd[min(hp - 1, hc - 1)]
+
+
+def _closed_form_with_terminal(sys, cfg, Pf, xi_ref):
+    """First move of the unconstrained MPC with a terminal cost, by weighted least squares."""
+    hp, hc, n = cfg.hp, cfg.hc, sys.nstates
+    iq, iu = sys.output_index("q"), sys.output_index("u10_local")
+    delay = cfg.delay_steps == 1
+    moves = cfg.terminal_cost == "lqr_moves"
+    ev, V = np.linalg.eigh(Pf)
+    F = math.sqrt(cfg.terminal_scale) * (np.sqrt(np.clip(ev, 0.0, None))[:, None] * V.T)
+
+    def xi_end(x0, tau_prev, dtau):
+        x, tau_end = plan_end(sys, x0, tau_prev, dtau, hp, delay)
+        return np.append(x, tau_end) if moves else x
+
+    def rows(x0, tau_prev, dtau, r):  # residual vector of the cost, affine in everything
+        y = simulate_plan(sys, x0, tau_prev, dtau, hp, delay)
+        hold = tau_prev + np.cumsum(dtau)
+        taus = np.array([hold[min(i, hc - 1)] for i in range(hp)])
+        return np.concatenate([math.sqrt(cfg.w_q) * (y[:, iq] - r), math.sqrt(cfg.w_u10) * y[:, iu],
+                               math.sqrt(cfg.w_dtau) * dtau, math.sqrt(cfg.w_tau) * taus,
+                               F @ (xi_end(x0, tau_prev, dtau) - xi_ref * r)])
+
+    zero = np.zeros(n)
+    M = np.stack([rows(zero, 0.0, np.eye(hc)[j], 0.0) for j in range(hc)], axis=1)
+
+    def first_move(x0, tau_prev, r):
+        b = -rows(x0, tau_prev, np.zeros(hc), r)
+        return np.linalg.lstsq(M, b, rcond=None)[0][0]
+
+    return first_move
+
+
+@pytest.mark.parametrize("form", ["lqr", "lqr_moves"])
+def test_terminal_weight_is_the_dare_tail_and_psd(form):
+    sys = toy_system()
+    cfg = MpcConfig(terminal_cost=form, w_q=1.0, w_u10=3e3, w_tau=1e-3, terminal_r=0.5)
+    ctrl = MpcController(sys, cfg)
+    A, B, Q0, x_ref = tail_model(sys, form, 1.0, 3e3, 1e-3 if form == "lqr_moves" else 0.0)
+    Pf_ref, _ = scipy_tail(A, B, Q0, 0.5)
+    Pf = ctrl.terminal_weight
+    assert Pf.shape == A.shape
+    np.testing.assert_array_equal(Pf, Pf.T)
+    ev = np.linalg.eigvalsh(Pf)
+    assert ev[0] >= -TOL["psd_rel"] * ev[-1]
+    np.testing.assert_allclose(Pf, Pf_ref, rtol=0, atol=TOL["terminal_rel"] * np.abs(Pf_ref).max())
+    np.testing.assert_allclose(ctrl.terminal_rest_state, x_ref, atol=TOL["rest_state"])
+    assert MpcController(sys, replace_cfg(cfg, terminal_cost="none")).terminal_weight is None
+
+
+def replace_cfg(cfg, **kw):
+    from dataclasses import replace
+    return replace(cfg, **kw)
+
+
+@pytest.mark.parametrize("form, delay", [("lqr", 0), ("lqr_moves", 0), ("lqr_moves", 1)])
+def test_unconstrained_step_with_terminal_cost_equals_closed_form(form, delay):
+    # the general case: hc < hp, so the held torque and the horizon's end enter the maps
+    sys = toy_system()
+    cfg = tight(tau_max_nm=1e6, dtau_max_nm=1e6, w_tau=1e-3, w_u10=3e3, w_dtau=1e-2,
+                terminal_cost=form, terminal_r=2.0, terminal_scale=0.7, delay_steps=delay)
+    ctrl = MpcController(sys, cfg)
+    _, _, _, xi_ref = tail_model(sys, form, cfg.w_q, cfg.w_u10)
+    first_move = _closed_form_with_terminal(sys, cfg, ctrl.terminal_weight, xi_ref)
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        x = rng.normal(size=4) * np.array([0.1, 1.0, 1e-4, 1e-2])
+        tau_prev, r = rng.normal(), rng.normal() * 0.3
+        res = ctrl.step(x, r, u_prev_nm=tau_prev)
+        assert res.status == "solved" and not res.fallback
+        expected = tau_prev + first_move(x, tau_prev, r)
+        assert res.tau_nm == pytest.approx(expected, abs=TOL["closed_form_tau_nm"])
+
+
+@pytest.mark.parametrize("form", ["lqr", "lqr_moves"])
+def test_terminal_cost_makes_a_short_horizon_act_like_the_infinite_one(form):
+    # With hc = hp = N and the MPC's stage cost equal to the tail's, the MPC with the terminal
+    # cost *is* the infinite-horizon LQR: its first move is -K (state - rest state at r).
+    sys = toy_system()
+    rho, N = 1e-2, 8
+    if form == "lqr":   # input the torque: weight it by w_tau, (a negligible move weight)
+        w = dict(w_tau=rho, w_dtau=1e-9)
+    else:               # input the torque move
+        w = dict(w_tau=1e-3, w_dtau=rho)
+    cfg = tight(hp=N, hc=N, w_q=1.0, w_u10=3e3, tau_max_nm=1e6, dtau_max_nm=1e6,
+                terminal_cost=form, terminal_r=rho, **w)
+    A, B, Q0, xi_ref = tail_model(sys, form, 1.0, 3e3, w["w_tau"] if form == "lqr_moves" else 0.0)
+    _, K = scipy_tail(A, B, Q0, rho)
+    with_tail = MpcController(sys, cfg)
+    without = MpcController(sys, replace_cfg(cfg, terminal_cost="none"))
+    rng = np.random.default_rng(7)
+    for _ in range(4):
+        x = rng.normal(size=4) * np.array([0.1, 1.0, 1e-4, 1e-2])
+        tau_prev, r = rng.normal() * 0.5, rng.normal() * 0.3
+        xi = x - xi_ref[:4] * r
+        if form == "lqr":
+            tau_lqr = float((-K @ xi)[0])
+        else:
+            tau_lqr = tau_prev + float((-K @ np.append(xi, tau_prev))[0])
+        t1 = with_tail.step(x, r, u_prev_nm=tau_prev).tau_nm
+        t0 = without.step(x, r, u_prev_nm=tau_prev).tau_nm
+        assert t1 == pytest.approx(tau_lqr, abs=TOL["lqr_gain_nm"])
+        assert abs(t0 - tau_lqr) > 100 * TOL["lqr_gain_nm"]  # the bare short horizon is not
+
+
+def test_rest_state_is_the_least_norm_one_and_survives_bad_scaling():
+    # two rigid bodies: rest anywhere; the output q1 + q2 = 1 at least norm is q1 = q2 = 1/2
+    dt = 1e-3
+    one = np.array([[1.0, dt], [0.0, 1.0]])
+    A = scipy.linalg.block_diag(one, one)
+    c = np.array([1.0, 0.0, 1.0, 0.0])
+    np.testing.assert_allclose(rest_state(A, c), [0.5, 0.0, 0.5, 0.0], atol=TOL["rest_state"])
+    # the toy in coordinates of wildly different units: the rest state transforms along
+    sys = toy_system()
+    S = np.diag([1e-3, 1e4, 1e6, 1e-5])
+    x_ref = rest_state(S @ sys.A @ np.linalg.inv(S), sys.C[0] @ np.linalg.inv(S))
+    np.testing.assert_allclose(x_ref, S @ [1.0, 0.0, 0.0, 0.0], rtol=1e-9, atol=1e-15)
+    with pytest.raises(ValueError, match="no rest state"):
+        rest_state(0.5 * np.eye(2), np.array([1.0, 0.0]))
+    with pytest.raises(ValueError, match="no rest state of the model moves"):
+        rest_state(sys.A, sys.C[1])  # the modal deflection is zero at every rest state
+
+
+def test_terminal_lqr_weight_rejects_an_unsolvable_problem():
+    # an unstable mode that the input cannot reach: no stabilizing solution
+    A = np.diag([1.5, 0.5])
+    B = np.array([[0.0], [1.0]])
+    with pytest.raises(ValueError, match="Riccati"):
+        terminal_lqr_weight(A, B, np.eye(2), 1.0)
+
+
+def test_terminal_cost_needs_no_direct_feedthrough():
+    sys = toy_system()
+    fed = LinearSystem(sys.A, sys.B, sys.C, np.array([[0.1], [0.0]]), DT_S,
+                       sys.state_names, sys.input_names, sys.output_names)
+    with pytest.raises(ValueError, match="needs D = 0"):
+        MpcController(fed, MpcConfig(terminal_cost="lqr_moves"))
+    MpcController(fed, MpcConfig(terminal_cost="none"))
+
+
+def augmented_toy():
+    """The toy with an input-disturbance state appended (as the observer's model)."""
+    sys = toy_system()
+    A = np.block([[sys.A, sys.B], [np.zeros((1, 4)), np.ones((1, 1))]])
+    return LinearSystem(A, np.vstack([sys.B, [[0.0]]]), np.hstack([sys.C, np.zeros((2, 1))]),
+                        sys.D, DT_S, sys.state_names + ("d_tau",), sys.input_names,
+                        sys.output_names)
+
+
+def test_disturbance_states_get_no_terminal_weight():
+    aug = augmented_toy()
+    np.testing.assert_array_equal(plant_state_indices(aug), [0, 1, 2, 3])
+    np.testing.assert_array_equal(plant_state_indices(aug, 3), [0, 1, 2])
+    with pytest.raises(ValueError, match="n_plant_states must be <= nstates = 5"):
+        plant_state_indices(aug, 6)
+    auto = MpcController(aug, MpcConfig())
+    explicit = MpcController(aug, MpcConfig(n_plant_states=4))
+    plain = MpcController(toy_system(), MpcConfig())
+    np.testing.assert_array_equal(auto.terminal_state_indices, [0, 1, 2, 3])
+    np.testing.assert_array_equal(auto.terminal_weight, explicit.terminal_weight)
+    np.testing.assert_allclose(auto.terminal_weight, plain.terminal_weight, rtol=1e-12)
+    # a zero disturbance: the augmented controller acts as the plain one
+    x = np.array([0.05, -0.2, 2e-4, 0.0])
+    assert auto.step(np.append(x, 0.0), 0.3).tau_nm == pytest.approx(
+        plain.step(x, 0.3).tau_nm, abs=TOL["same_solution_nm"] * 100)
+
+
+def test_terminal_cost_keeps_the_per_step_work():
+    # the terminal term lives in the constant Hessian and the precomputed gradient map: the
+    # per-step product and the solver's problem have the same sizes with and without it
+    sys = toy_system()
+    a = MpcController(sys, MpcConfig(terminal_cost="none"))
+    b = MpcController(sys, MpcConfig(terminal_cost="lqr_moves"))
+    assert a._Gz.shape == b._Gz.shape and a._z.shape == b._z.shape
+    assert (a._nv, a._m) == (b._nv, b._m)
+
+
+def test_terminal_weight_changes_take_effect_at_the_next_step():
+    sys = toy_system()
+    x = np.array([0.1, 0.5, 1e-4, 0.0])
+    ctrl = MpcController(sys, tight(tau_max_nm=1e6, dtau_max_nm=1e6, terminal_cost="lqr_moves"))
+    before = ctrl.step(x, 0.3, u_prev_nm=0.0).tau_nm
+    ctrl.update_weights(terminal_r=3.0, terminal_scale=0.5)
+    after = ctrl.step(x, 0.3, u_prev_nm=0.0).tau_nm
+    fresh = MpcController(sys, tight(tau_max_nm=1e6, dtau_max_nm=1e6, terminal_r=3.0,
+                                     terminal_scale=0.5, terminal_cost="lqr_moves")).step(x, 0.3, u_prev_nm=0.0).tau_nm
+    assert after == pytest.approx(fresh, abs=TOL["same_solution_nm"])
+    assert abs(after - before) > 1e-3
+    ctrl.update_weights(terminal_scale=0.0)  # no terminal term at all
+    off = ctrl.step(x, 0.3, u_prev_nm=0.0).tau_nm
+    none = MpcController(sys, tight(tau_max_nm=1e6, dtau_max_nm=1e6, terminal_cost="none"))
+    assert off == pytest.approx(none.step(x, 0.3, u_prev_nm=0.0).tau_nm,
+                                abs=TOL["same_solution_nm"])
+
+
+def test_terminal_cost_tames_the_overshoot_of_a_short_horizon_under_the_torque_limit():
+    # The default terminal cost (slow tail) on the toy: the paper's cost overshoots a 0.5 rad
+    # step by about 14 % at hp = 55 (it accelerates too long to brake within 5 N m); with the
+    # terminal cost the step is taken without overshoot, tracks and still damps the mode.
+    sys = toy_system()
+    cfg = toy_config(terminal_cost="lqr_moves", terminal_r=100.0)
+    xs0, _, _ = closed_loop(MpcController(sys, toy_config()), sys, 0.5, 1500)
+    xs, taus, results = closed_loop(MpcController(sys, cfg), sys, 0.5, 1500)
+    assert not any(r.fallback for r in results)
+    assert np.max(np.abs(taus)) <= 5.0
+    overshoot = (np.max(xs[:, 0]) - 0.5) / 0.5
+    assert (np.max(xs0[:, 0]) - 0.5) / 0.5 > 0.1
+    assert overshoot < 0.01
+    assert abs(xs[-1, 0] - 0.5) < TOL["track_rad"]
+    assert np.max(np.abs(xs[-300:, 2])) < 1e-2 * np.max(np.abs(xs[:, 2]))
+    # the same with the one-period delay model on a delayed plant
+    xs_d, _, res_d = closed_loop(MpcController(sys, replace_cfg(cfg, delay_steps=1)), sys, 0.5,
+                                 1500, delay=True)
+    assert not any(r.fallback for r in res_d)
+    assert (np.max(xs_d[:, 0]) - 0.5) / 0.5 < 0.01 and abs(xs_d[-1, 0] - 0.5) < TOL["track_rad"]
+
+
+def test_soft_q_limit_with_terminal_cost_needs_the_larger_exact_penalty():
+    # The terminal cost pulls towards the reference too: the exact penalty must exceed the
+    # multiplier 2 (w_q hp + terminal_scale Pf_qq) |r - q_max| (here about 290 on the toy).
+    sys = toy_system()
+    x = np.array([0.19, 1.0, 0.0, 0.0])
+    cfg = toy_config(terminal_cost="lqr_moves", terminal_r=100.0, q_max_rad=0.2, max_iter=4000)
+    pf_qq = MpcController(sys, cfg).terminal_weight[0, 0]
+    needed = 2.0 * (cfg.w_q * cfg.hp + pf_qq) * (1.0 - 0.2)
+    weak = MpcController(sys, replace_cfg(cfg, soft_q_l1=0.3 * needed)).step(x, 1.0)
+    strong = MpcController(sys, replace_cfg(cfg, soft_q_l1=10.0 * needed)).step(x, 1.0)
+    assert not weak.fallback and not strong.fallback
+    assert np.max(weak.y_pred[:, 0]) > 0.2 + 10 * TOL["soft_q_rad"]
+    assert np.max(strong.y_pred[:, 0]) <= 0.2 + TOL["soft_q_rad"]

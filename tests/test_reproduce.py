@@ -279,10 +279,15 @@ def test_plan_has_every_case_once():
 def test_json_mode_prints_only_the_document(tmp_path, monkeypatch, capsys):
     """--json: the report's JSON is the only thing on stdout; Table 2 goes to stderr.
 
-    Runs in this process (--jobs 1) with the quick runs shortened further to keep it cheap.
+    Runs in this process (--jobs 1) with the quick runs shortened further and the figures
+    only counted, not drawn (drawing is checked on the full quick report above), to keep it
+    cheap.
     """
     monkeypatch.setitem(S.DURATION_S, "quick", 0.3)
     monkeypatch.setitem(S.IMPULSE_DURATION_S, "quick", 0.3)
+    drawn = []
+    monkeypatch.setattr(R, "plot_series", lambda panels, path, **kw: drawn.append(path))
+    monkeypatch.setattr(R, "plot_runs", lambda series, path, **kw: drawn.append(path))
     rc = main(["reproduce", "--quick", "--out", str(tmp_path), "--jobs", "1", "--json"])
     assert rc == 0
     cap = capsys.readouterr()
@@ -290,5 +295,7 @@ def test_json_mode_prints_only_the_document(tmp_path, monkeypatch, capsys):
     assert doc == json.loads((tmp_path / "report.json").read_text())
     assert doc["runs"]["mpc_1khz"]["scenario"]["duration_s"] == 0.3
     assert "| MPC @ 1 kHz (paper) |" in cap.err
+    assert sorted(p.name for p in drawn) == sorted(
+        f for st in doc["studies"].values() for f in st["figures"])
     for path, v in _walk(doc):
         assert v is not None or R.null_is_documented(path), path

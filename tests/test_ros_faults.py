@@ -101,6 +101,8 @@ class TestGraph:
         for p in self.procs:
             if p.poll() is None:
                 self.stop(p, signal.SIGTERM, 5.0)
+        self.ex.remove_node(self.node)
+        self.ex.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
         self.lease.release()

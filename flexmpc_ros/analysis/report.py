@@ -49,6 +49,9 @@ NULLABLE_KEYS = {
     "git_commit": "not run from a git checkout",
     "pid_vs_mpc_settle_0p02_ratio": "a settling time is null",
     "value": "a target's figure that is null (never settled / not reached)",
+    "q_error_final_rad": "the run ended in a plant fault (no finite sample there)",
+    "q_error_max_abs_second_half_rad": "the run ended in a plant fault",
+    "peak_u9_local_um": "the run ended in a plant fault before any finite sample",
 }
 
 #: Keys under which any ``null`` is documented (anywhere below them).
@@ -425,7 +428,8 @@ def section_nominal(r: dict, out: Path) -> Section:
         "metrics": m,
         "q_error_final_rad": float(err[-1]),
         "q_error_max_abs_second_half_rad": float(np.max(np.abs(err[after]))),
-        "peak_u9_local_um": float(np.nanmax(np.abs(r["u9_m"])) * 1e6),
+        "peak_u9_local_um": (float(np.nanmax(np.abs(r["u9_m"])) * 1e6)
+                             if np.any(np.isfinite(r["u9_m"])) else None),
         "scenario": r["scenario"],
         "qp": r["qp"],
     }
@@ -436,8 +440,9 @@ def section_nominal(r: dict, out: Path) -> Section:
         f"observer. Horizons Hp = {r['scenario'].get('hp')}, Hc = {r['scenario'].get('hc')} "
         "(the defaults when this report ran).\n",
         format_table([("MPC @ 1 kHz", m)], PAPER_TABLE2),
-        f"\nCrank error at the end: {numbers['q_error_final_rad']:.2e} rad; peak |u9_local| "
-        f"(axial) {numbers['peak_u9_local_um']:.2f} um"
+        f"\nCrank error at the end: {fmt(numbers['q_error_final_rad'], '{:.2e}')} rad; "
+        "peak |u9_local| "
+        f"(axial) {fmt(numbers['peak_u9_local_um'], '{:.2f}')} um"
         + (f"; QP: median {r['qp']['iterations_median']:.0f} iterations, "
            f"{r['qp']['fallbacks']} fallbacks" if r["qp"] else "") + ".\n",
         _img("mpc_nominal.png", f"Nominal response, first {tmax:g} s."),
@@ -491,7 +496,8 @@ def section_robustness(results: dict, out: Path) -> Section:
         within = bool(m["stable"] and ratio is not None and ratio <= ROBUST_SETTLE_FACTOR)
         record[key] = {**_run_record(r), "settle_0p02_ratio_vs_nominal": ratio,
                        "within_target": within}
-        rows.append([r["label"], fmt(m["stable"]), fmt(s, "{:.0f}", "not settled"),
+        stable_txt = fmt(m["stable"]) + (f" (plant fault: {r['fault']})" if r["fault"] else "")
+        rows.append([r["label"], stable_txt, fmt(s, "{:.0f}", "not settled"),
                      fmt(ratio, "{:.2f}"), fmt(within), fmt(m["overshoot_pct"], "{:.2f}")])
         table_rows.append((r["label"], m))
     all_stable = all(c["metrics"]["stable"] for c in record.values())

@@ -164,7 +164,7 @@ QP_VARIABLES = ("levels", "moves", "whitened")
 TERMINAL_COSTS = ("none", "lqr", "lqr_moves")
 #: Regularization of the terminal LQ state weight, relative to its largest diagonal entry in
 #: the balanced coordinates of A (so that it is tiny for every state whatever its unit).
-TERMINAL_STATE_REG = 1e-9
+TERMINAL_STATE_REG = 1e-12
 
 
 @dataclass(frozen=True)
@@ -181,9 +181,9 @@ class MpcConfig:
                  1, 500)
     w_q: float = _f(1.0, "weight on the squared crank tracking error (r - q)^2", "1/rad^2",
                     0.0, 1e15)
-    w_u10: float = _f(3.0e3, "weight on the squared mid-span deflection u10_local^2", "1/m^2",
+    w_u10: float = _f(1.0e3, "weight on the squared mid-span deflection u10_local^2", "1/m^2",
                       0.0, 1e20)
-    w_dtau: float = _f(1.0e-3, "weight on the squared torque move dtau^2 (> 0: keeps the "
+    w_dtau: float = _f(5.0e-2, "weight on the squared torque move dtau^2 (> 0: keeps the "
                        "Hessian positive definite)", "1/(N m)^2", 0.0, 1e15, lo_open=True)
     w_tau: float = _f(0.0, "weight on the squared torque tau^2 over the prediction horizon",
                       "1/(N m)^2", 0.0, 1e15)
@@ -228,14 +228,17 @@ class MpcConfig:
     warm_start: bool = _f(True, "warm-start OSQP from its previous solution")
     qp_variables: str = _f("levels", "the solver's variables: 'levels' (the torques "
                            "tau(k..k+hc-1)), 'moves' (dtau) or 'whitened' (R dtau, 2H = R^T R)")
-    terminal_cost: str = _f("lqr", "terminal cost on the predicted plant state x(k+hp): "
-                            "'lqr' (the infinite-horizon LQ cost-to-go of the stage cost, from "
-                            "the DARE) or 'none'")
+    terminal_cost: str = _f("lqr_moves", "terminal cost on the predicted state at the horizon's "
+                            "end (the infinite-horizon LQ cost-to-go of an unconstrained tail, "
+                            "from the DARE): 'lqr_moves' (plant state and held torque, the tail "
+                            "moves the torque), 'lqr' (plant state, the tail sets the torque) "
+                            "or 'none'")
     terminal_scale: float = _f(1.0, "factor on the terminal weight (1: the LQ cost-to-go)", "",
                                0.0, 1e6)
-    terminal_r: float = _f(1.0e-3, "torque weight r of the terminal LQ problem, on tau^2 "
-                           "(w_tau is added to it); larger: a gentler assumed tail",
-                           "1/(N m)^2", 0.0, 1e15, lo_open=True)
+    terminal_r: float = _f(100.0, "input weight of the terminal LQ tail: on dtau^2 for "
+                           "'lqr_moves' (w_dtau: the MPC's own cost continued; larger: the tail "
+                           "reverses the torque as slowly as the torque limit forces it to), "
+                           "on tau^2 for 'lqr'", "1/(N m)^2", 0.0, 1e15, lo_open=True)
     n_plant_states: int = _f(0, "number of leading plant states that get the terminal cost "
                              "(0: every state whose name does not start with 'd_', i.e. all but "
                              "the observer's disturbance states)", "", 0, 10**6)

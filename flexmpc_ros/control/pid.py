@@ -54,9 +54,11 @@ class PidConfig:
     """
 
     # defaults tuned on scenario S0 (nonlinear plant) to move the crank about as fast as the MPC,
-    # as the paper did: rise 71 ms, overshoot 35 % (`flexmpc simulate --controller pid`)
+    # as the paper did: rise 79 ms, overshoot 55 %, |u10| < 0.02 mm after 3.07 s
+    # (`flexmpc simulate --controller pid`). Higher gains excite the 545 Hz hub wind-up mode,
+    # above the 500 Hz Nyquist frequency, and lose stability (kp = 10, kd = 0.35 diverges).
     kp: float = field(
-        default=10.0,
+        default=8.0,
         metadata={"doc": "proportional gain", "unit": "N m/rad", "min": 0.0},
     )
     ki: float = field(
@@ -64,11 +66,11 @@ class PidConfig:
         metadata={"doc": "integral gain", "unit": "N m/(rad s)", "min": 0.0},
     )
     kd: float = field(
-        default=0.35,
+        default=0.2,
         metadata={"doc": "derivative gain", "unit": "N m s/rad", "min": 0.0},
     )
     tf_s: float = field(
-        default=0.003,
+        default=0.002,
         metadata={
             "doc": "time constant of the first-order filter on the derivative (0: unfiltered "
             "backward difference); a few control periods keeps encoder noise out",

@@ -584,6 +584,12 @@ class _Launcher:
         return bool(res.success), res.message
 
     def close(self) -> None:
+        # the executor holds the node: without shutting it down the participant (and the
+        # reference publisher) outlive the context and later runs on this domain see them
+        with contextlib.suppress(Exception):
+            self.executor.remove_node(self.node)
+        with contextlib.suppress(Exception):
+            self.executor.shutdown()
         with contextlib.suppress(Exception):
             self.node.destroy_node()
         self.rclpy.try_shutdown(context=self.ctx)

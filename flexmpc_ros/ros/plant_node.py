@@ -9,8 +9,9 @@ Topics (QoS from :mod:`flexmpc_ros.recording.topics`):
 
 - publishes ``/flexmpc/measurement`` (every control period, stamp ``t_k``), ``/flexmpc/
   plant_state`` and ``/flexmpc/applied_command`` (every plant period ``t_i``: the state at
-  ``t_i`` and the torque applied over ``[t_i, t_i+1)``; one last plant_state at the end of the
-  run), ``/clock`` (lockstep, every plant period), ``/diagnostics``;
+  ``t_i`` and the torque applied over ``[t_i, t_i+1)``; in lockstep one last plant_state at
+  ``t_N``, as the in-process recording has), ``/clock`` (lockstep, every plant period),
+  ``/diagnostics``;
 - subscribes ``/flexmpc/torque_command``.
 
 Modes (parameter ``mode``, read-only):
@@ -443,7 +444,8 @@ class PlantNode(FlexNode):
         self._publish_state(stamp, x_start, tau)
         self._publish_applied(stamp, tau, age)
         if self.i >= self.n_ticks:
-            self._publish_state(wall_ns(), self.plant.x, tau)
+            # no extra final state here: its stamp would be no tick's, and a recording's
+            # per-tick topics are checked for holes by their common stamps
             self._finish()
 
     # ------------------------------------------------------------------ end

@@ -362,6 +362,8 @@ def replay_online(path, *, rate: float = 1.0, topics: Iterable[str] | None = Non
         wall = time.perf_counter() - t0
         for p in pubs.values():  # give reliable subscribers a moment for the last messages
             p.wait_for_all_acked(rclpy.duration.Duration(seconds=0.2))
+        ex.remove_node(node)
+        ex.shutdown()
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
