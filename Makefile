@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/flexmpc demo --inprocess --out out/demo
+	$(BIN)/flexmpc demo --out out/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

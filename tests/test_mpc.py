@@ -6,14 +6,20 @@ deflection ``u10_local``. The controller's prediction model is the plant itself 
 so what the MPC predicts for the next period is what happens.
 """
 import math
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
 import scipy.linalg
 
-from flexmpc_ros.control.mpc import (MpcConfig, MpcController, MpcResult, plant_state_indices,
-                                     rest_state, terminal_lqr_weight)
+from flexmpc_ros.control.mpc import (
+    MpcConfig,
+    MpcController,
+    MpcResult,
+    plant_state_indices,
+    rest_state,
+    terminal_lqr_weight,
+)
 from flexmpc_ros.model.linear import LinearSystem
 
 TOL = {
@@ -532,7 +538,6 @@ def test_terminal_weight_is_the_dare_tail_and_psd(form):
 
 
 def replace_cfg(cfg, **kw):
-    from dataclasses import replace
     return replace(cfg, **kw)
 
 
@@ -665,8 +670,9 @@ def test_terminal_weight_changes_take_effect_at_the_next_step():
     before = ctrl.step(x, 0.3, u_prev_nm=0.0).tau_nm
     ctrl.update_weights(terminal_r=3.0, terminal_scale=0.5)
     after = ctrl.step(x, 0.3, u_prev_nm=0.0).tau_nm
-    fresh = MpcController(sys, tight(tau_max_nm=1e6, dtau_max_nm=1e6, terminal_r=3.0,
-                                     terminal_scale=0.5, terminal_cost="lqr_moves")).step(x, 0.3, u_prev_nm=0.0).tau_nm
+    fresh_cfg = tight(tau_max_nm=1e6, dtau_max_nm=1e6, terminal_r=3.0, terminal_scale=0.5,
+                      terminal_cost="lqr_moves")
+    fresh = MpcController(sys, fresh_cfg).step(x, 0.3, u_prev_nm=0.0).tau_nm
     assert after == pytest.approx(fresh, abs=TOL["same_solution_nm"])
     assert abs(after - before) > 1e-3
     ctrl.update_weights(terminal_scale=0.0)  # no terminal term at all
@@ -711,3 +717,37 @@ def test_soft_q_limit_with_terminal_cost_needs_the_larger_exact_penalty():
     assert not weak.fallback and not strong.fallback
     assert np.max(weak.y_pred[:, 0]) > 0.2 + 10 * TOL["soft_q_rad"]
     assert np.max(strong.y_pred[:, 0]) <= 0.2 + TOL["soft_q_rad"]
+
+
+@pytest.mark.parametrize("dt_s", [1e-3, 1e-2])
+def test_terminal_cost_on_the_four_bar_model(dt_s):
+    # the real prediction model (26 states, modes up to 6.7 kHz, cond(A) ~ 1e18 at 1 ms) with
+    # the observer's input disturbance appended: the DARE is solved accurately, the weight is
+    # symmetric PSD, the disturbance state gets none, and the rest state is the crank angle
+    from flexmpc_ros.control.observer import KalmanObserver, ObserverConfig
+    from flexmpc_ros.sim.closedloop import Scenario, controller_model
+
+    plant = controller_model(Scenario(control_dt_s=dt_s))
+    aug = KalmanObserver(plant, ObserverConfig(disturbance="input")).augmented
+    cfg = MpcConfig()
+    ctrl = MpcController(aug, cfg)
+    n = plant.nstates
+    np.testing.assert_array_equal(ctrl.terminal_state_indices, np.arange(n))
+    Pf = ctrl.terminal_weight
+    assert Pf.shape == (n + 1, n + 1)
+    np.testing.assert_array_equal(Pf, Pf.T)
+    ev = np.linalg.eigvalsh(Pf)
+    assert ev[0] >= -TOL["psd_rel"] * ev[-1]
+    e_q = np.zeros(n + 1)
+    e_q[plant.state_index("q")] = 1.0 / plant.C[plant.output_index("q"), plant.state_index("q")]
+    np.testing.assert_allclose(ctrl.terminal_rest_state, e_q, atol=1e-9)
+    # Riccati residual of P = Pf + Q0 (the tail model written out here)
+    iq, iu = plant.output_index("q"), plant.output_index("u10_local")
+    Av = np.block([[plant.A, plant.B], [np.zeros((1, n)), np.ones((1, 1))]])
+    Bv = np.vstack([plant.B, [[1.0]]])
+    Cq, Cu = np.append(plant.C[iq], 0.0), np.append(plant.C[iu], 0.0)
+    Q0 = cfg.w_q * np.outer(Cq, Cq) + cfg.w_u10 * np.outer(Cu, Cu)
+    P = Pf + Q0
+    BtPA = Bv.T @ P @ Av
+    res = Av.T @ P @ Av - BtPA.T @ BtPA / (cfg.terminal_r + (Bv.T @ P @ Bv)[0, 0]) + Q0 - P
+    assert np.linalg.norm(res) <= 1e-6 * np.linalg.norm(P)

@@ -26,20 +26,29 @@ def add_arguments(p) -> None:
                    help="simulate in process instead of running the ROS 2 graph")
 
 
-def _record_inprocess(name, controller, fc, duration, bag: Path) -> None:
+def _scenario(controller, fc, duration):
+    from flexmpc_ros.sim.closedloop import Scenario
+
+    return Scenario(controller=controller, control_dt_s=round(1.0 / fc, 9), duration_s=duration)
+
+
+def _record_inprocess(controller, fc, duration, bag: Path) -> str:
     from flexmpc_ros.recording.simrec import SimRecorder
-    from flexmpc_ros.sim.closedloop import Scenario, simulate
+    from flexmpc_ros.sim.closedloop import simulate
 
-    sc = Scenario(controller=controller, control_dt_s=round(1.0 / fc, 9), duration_s=duration)
-    simulate(sc, recorder=SimRecorder(bag))
+    simulate(_scenario(controller, fc, duration), recorder=SimRecorder(bag))
+    return "in process"
 
 
-def _record_ros(name, controller, fc, duration, bag: Path) -> None:
+def _record_ros(controller, fc, duration, bag: Path) -> str:
     from flexmpc_ros.ros.launcher import run_graph
 
-    run_graph(controller=controller, mode="lockstep", duration_s=duration, bag=str(bag),
-              params=[f"controller:fc_hz={fc}"] if controller == "mpc" and fc != 1000.0 else [],
-              fc_hz=fc)
+    res = run_graph(_scenario(controller, fc, duration), mode="lockstep", bag=str(bag))
+    if res.fault:
+        raise RuntimeError(f"plant fault: {res.fault}")
+    sps = res.steps_per_wall_s
+    return (f"over ROS 2, lockstep, domain {res.domain_id}, {res.wall_s:.1f} s wall"
+            + (f", {sps:.0f} plant steps/s" if sps else ""))
 
 
 def run(args) -> int:
@@ -53,14 +62,13 @@ def run(args) -> int:
     files = []
     for name, controller, fc in RUNS:
         bag = bags / f"s0_{name}.mcap"
-        how = "in process" if args.inprocess else "over ROS 2 (lockstep)"
-        print(f"[demo] {name}: {controller} at {fc:g} Hz {how} -> {bag}", file=sys.stderr,
-              flush=True)
+        print(f"[demo] {name}: {controller} at {fc:g} Hz -> {bag}", file=sys.stderr, flush=True)
         try:
-            record(name, controller, fc, args.duration, bag)
+            how = record(controller, fc, args.duration, bag)
         except Exception as exc:  # report which run failed, with the reason
             print(f"[demo] {name} failed: {exc}", file=sys.stderr)
             return 1
+        print(f"[demo]   done ({how})", file=sys.stderr, flush=True)
         files.append(str(bag))
     print("[demo] comparison (paper's Table 2 layout, ours next to the paper's):",
           file=sys.stderr)

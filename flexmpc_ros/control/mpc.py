@@ -198,7 +198,9 @@ class MpcConfig:
     u10_max_m: float = _f(math.inf, "soft limit |u10_local| <= u10_max on the predicted "
                           "deflection (inf: none)", "m", 0.0, math.inf, lo_open=True)
     soft_q_l1: float = _f(1.0e2, "exact (l1) penalty on the q-limit slack; must exceed the "
-                          "limit's multiplier (about 2 w_q hp |r - q_limit|); larger slows OSQP",
+                          "limit's multiplier (about 2 (w_q hp + terminal_scale Pf_qq) "
+                          "|r - q_limit|, Pf_qq the terminal weight's q entry, see "
+                          "MpcController.terminal_weight); larger slows OSQP",
                           "1/rad", 0.0, 1e20)
     soft_q_l2: float = _f(1.0e2, "quadratic penalty on the q-limit slack", "1/rad^2", 0.0, 1e20,
                           lo_open=True)
@@ -393,8 +395,8 @@ def rest_state(A, c, tol: float = 1e-9) -> np.ndarray:
     matrix :math:`D^{-1} (A - I) D` (``scipy.linalg.matrix_balance``; the plant's model mixes
     metres, radians and their rates, which hides the gap between zero and the small singular
     values of the elastic modes in the unbalanced matrix). Within that null space (orthonormal
-    basis :math:`N` in the original coordinates) the least-norm :math:`x = N lpha` with
-    :math:`c N lpha = 1` is returned; the rest state at a reference ``r`` is ``r`` times it.
+    basis :math:`N` in the original coordinates) the least-norm :math:`x = N \alpha` with
+    :math:`c N \alpha = 1` is returned; the rest state at a reference ``r`` is ``r`` times it.
 
     Parameters
     ----------
@@ -931,13 +933,14 @@ class MpcController:
         ----------
         **weights : float
             Any of ``w_q, w_u10, w_dtau, w_tau, soft_q_l1, soft_q_l2, soft_u10_l1,
-            soft_u10_l2`` (validated as in :class:`MpcConfig`).
+            soft_u10_l2, terminal_scale, terminal_r`` (validated as in :class:`MpcConfig`).
 
         Notes
         -----
-        ``P`` stays the identity; the whitened constraint matrix keeps its sparsity pattern,
-        so OSQP's data is updated in place (``update(Ax=...)``, one refactorization) and the
-        solver stays alive. The warm start is reset (the variables' meaning changed).
+        ``P`` and ``A`` keep their sparsity patterns, so OSQP's data is updated in place
+        (``update(Px=..., Ax=...)``, one refactorization) and the solver stays alive. The warm
+        start is reset. A change of ``w_q``, ``w_u10``, ``w_tau`` or ``terminal_r`` solves the
+        terminal cost's Riccati equation again (tens of milliseconds on the 26-state plant).
         """
         bad = [k for k in weights if k not in WEIGHT_FIELDS]
         if bad:
