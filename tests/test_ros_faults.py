@@ -317,8 +317,9 @@ def test_realtime_watchdog_applies_zero_torque(graph):
     plant = graph.start("plant_node", "mode:=realtime", f"duration_s:={n_ticks / 1000}",
                         f"watchdog_s:={watchdog_s}", "on_missing_command:=zero",
                         "start:=trigger")
-    graph.trigger_plant(lambda: fake.status, {f"pub {T.APPLIED_COMMAND}": 1, f"pub {T.MEASUREMENT}": 1,
-                                      f"sub {T.TORQUE_COMMAND}": 1})
+    graph.trigger_plant(lambda: fake.status, {f"pub {T.APPLIED_COMMAND}": 1,
+                                              f"pub {T.MEASUREMENT}": 1,
+                                              f"sub {T.TORQUE_COMMAND}": 1})
     assert graph.spin_until(lambda: plant.poll() is not None)
     assert plant.returncode == 0, plant.stderr.read().decode()
     fake.wait_done(graph, n_ticks)

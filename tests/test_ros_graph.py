@@ -28,7 +28,8 @@ TOL = {
     "replay_command_nm": 1e-9,  # offline replay against the recorded commands
     "replay_estimate": 1e-9,
     # realtime on this shared 2-core machine: loose floors that still catch a broken loop
-    "realtime_on_time_min": 0.5,
+    # (flexmpc run's figures for 10 s are in the report, not asserted here)
+    "realtime_on_time_min": 0.8,
     "realtime_latency_median_max_us": 5000.0,
 }
 DURATION_S = 0.5
@@ -109,7 +110,7 @@ def test_lockstep_pid_and_mpc_100hz_equal_inprocess(tmp_path_factory):
 
 def test_realtime_mpc_keeps_deadlines(tmp_path_factory):
     sc = Scenario(controller="mpc", duration_s=2.0)
-    res, run = _run(tmp_path_factory, sc, mode="realtime")
+    res, run = _run(tmp_path_factory, sc, mode="realtime", rt_priority=20)  # as flexmpc run
     m = run_metrics(run)
     counts = {t: info.count for t, info in run.topics.items()}
     assert counts[T.APPLIED_COMMAND] == sc.n_plant_steps

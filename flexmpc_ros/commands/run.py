@@ -61,6 +61,10 @@ def add_arguments(p) -> None:
                    help="time for the graph to connect before giving up (default 30 s)")
     p.add_argument("--log-dir", metavar="DIR", default=None,
                    help="keep the node logs and parameter files here")
+    p.add_argument("--rt-priority", type=int, default=20, metavar="N",
+                   help="realtime mode: SCHED_FIFO priority of the node threads (plant N+2, "
+                        "controllers N+1, recorder N) where permitted; 0: normal scheduling "
+                        "(default 20)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(_parser=p)
 
@@ -83,6 +87,8 @@ def run(args) -> int:
         parser.error(str(exc))
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
         parser.error(f"--domain-id must be in 0..232, got {args.domain_id}")
+    if not 0 <= args.rt_priority <= 97:
+        parser.error(f"--rt-priority must be in 0..97, got {args.rt_priority}")
     if not args.connect_timeout > 0:
         parser.error(f"--connect-timeout must be positive, got {args.connect_timeout}")
     bag = args.bag or _default_bag(args.controller, args.mode)
@@ -95,7 +101,7 @@ def run(args) -> int:
         res = L.run_graph(
             scenario, mode=args.mode, bag=bag, overrides=overrides, domain_id=args.domain_id,
             discovery=args.discovery, connect_timeout_s=args.connect_timeout,
-            log_dir=args.log_dir,
+            log_dir=args.log_dir, rt_priority=args.rt_priority,
         )
     except L.LaunchError as exc:
         print(f"flexmpc run: error: {exc}", file=sys.stderr)
@@ -130,6 +136,9 @@ def run(args) -> int:
             except ValueError:
                 pass
     out["fault"] = res.fault
+    out["rt_priority"] = args.rt_priority if res.mode == "realtime" and not res.notes else 0
+    for note in res.notes:
+        print(f"flexmpc run: note: {note}", file=sys.stderr)
     status_code = 0 if res.fault is None else 1
     if args.json:
         emit_json(out)

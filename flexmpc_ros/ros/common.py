@@ -11,12 +11,13 @@
   counts that the launcher reads to know the graph is connected.
 - :func:`run_node` is the Jazzy ``main`` pattern (init, EventsExecutor, spin, interrupt
   handling, destroy, try_shutdown). SIGINT and SIGTERM both shut the context down (rclpy's
-  default signal handlers); the loop then leaves ``spin_once`` and the node's ``close()`` runs.
+  default signal handlers); the loop then leaves the executor and the node's ``close()`` runs.
   ``EventsExecutor.spin()`` of this rclpy (7.1) does not return after a signal (it spins at
-  full CPU), so the loop calls ``spin_once(timeout_sec=0.1)`` and checks ``rclpy.ok()``.
+  full CPU), so the loop runs ``spin_until_future_complete(done, timeout_sec=0.1)``.
 """
 from __future__ import annotations
 
+import gc
 import math
 import os
 import sys
@@ -39,6 +40,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.task import Future
 
 from ..recording import topics as T
 from ..recording.topics import DURATION_INFINITE, default_qos, validate_qos
@@ -300,9 +302,25 @@ class FlexNode(Node):
     publish a last status there).
     """
 
-    finished: bool = False
     exit_code: int = 0
     stop_requested: bool = False
+    _done: Future | None = None
+
+    @property
+    def done_future(self) -> Future:
+        """Completed when the node is finished (the executor then returns at once)."""
+        if self._done is None:
+            self._done = Future()
+        return self._done
+
+    @property
+    def finished(self) -> bool:
+        return self._done is not None and self._done.done()
+
+    @finished.setter
+    def finished(self, value: bool) -> None:
+        if value and not self.done_future.done():
+            self.done_future.set_result(True)
 
     def request_stop(self) -> None:
         """A stop signal arrived: finish (override to drain first)."""
@@ -335,8 +353,8 @@ def run_node(factory: Callable[[], FlexNode], args: list[str] | None = None) -> 
     The process installs its own SIGINT/SIGTERM handlers (rclpy's are disabled with
     ``SignalHandlerOptions.NO``): the first signal calls ``node.request_stop()`` and the loop
     runs on until the node says ``finished`` (so the recorder can take what is still queued);
-    a second signal stops at once. The handler runs in the main thread between two
-    ``spin_once`` calls, at most 0.1 s after the signal.
+    a second signal stops at once. The handler runs in the main thread, at most 0.1 s after
+    the signal (the executor returns to Python at least that often).
     """
     import signal
 
@@ -367,8 +385,14 @@ def run_node(factory: Callable[[], FlexNode], args: list[str] | None = None) -> 
             return EXIT_START_FAILURE
         executor = EventsExecutor()
         executor.add_node(node)
-        while rclpy.ok() and not node.finished:
-            executor.spin_once(timeout_sec=0.1)
+        # what exists now lives as long as the node: keep it out of the collector's scans
+        # (shorter pauses in the 1 kHz loop)
+        gc.freeze()
+        done = node.done_future
+        while rclpy.ok() and not done.done():
+            # the executor's own loop (cheaper per event than spin_once from Python); the
+            # timeout hands control back so that a signal handler can run
+            executor.spin_until_future_complete(done, timeout_sec=0.1)
         rc = node.exit_code
     except (KeyboardInterrupt, ExternalShutdownException):
         rc = node.exit_code if node is not None else 0

@@ -631,6 +631,7 @@ class RunResult:
     log_dir: str
     plant_status: dict = field(default_factory=dict)
     fault: str | None = None  # the plant's fault (dead point ...) when the run ended early
+    notes: list[str] = field(default_factory=list)
 
     @property
     def steps_per_wall_s(self) -> float | None:
@@ -652,6 +653,7 @@ def run_graph(
     python: str = sys.executable,
     extra_metadata: Mapping[str, Any] | None = None,
     on_started=None,
+    rt_priority: int | None = None,
 ) -> RunResult:
     """Start the graph for ``scenario``, run it to the end, stop it; see the module docstring.
 
@@ -677,6 +679,10 @@ def run_graph(
         after a successful run).
     on_started : callable, optional
         ``on_started(processes)`` right after the plant started (tests inject faults here).
+    rt_priority : int, optional
+        Realtime mode: run the nodes' threads with SCHED_FIFO at this priority (plant +2,
+        controllers +1, recorder +0), as a realtime deployment would; None or 0: normal
+        scheduling. Failure to set it (no permission) is reported in ``RunResult.notes``.
 
     Returns
     -------
@@ -744,6 +750,9 @@ def run_graph(
                     f"the graph did not connect within {connect_timeout_s:g} s ({detail}); "
                     f"logs in {logs}")
         connect_s = time.monotonic() - t0
+        rt_problems: list[str] = []
+        if mode == "realtime" and rt_priority:
+            rt_problems = set_realtime_priority(procs, int(rt_priority))
         started, message = launcher.call_start(10.0)
         if not started:
             _check_alive(procs, "at start")
@@ -789,9 +798,11 @@ def run_graph(
                               f"{procs.procs[name].stderr_tail()}")
         ok = True
         codes["plant"] = plant.poll()
+        notes = [f"SCHED_FIFO not set: {rt_problems[0]}"] if rt_problems else []
         return RunResult(str(bag), lease.domain_id, mode, scenario.controller, wall_s,
                          connect_s, codes, str(logs), plant_status,
-                         plant_status.get("fault") if plant.poll() == EXIT_PLANT_FAULT else None)
+                         plant_status.get("fault") if plant.poll() == EXIT_PLANT_FAULT else None,
+                         notes)
     finally:
         procs.stop_all()
         if launcher is not None:
@@ -801,6 +812,33 @@ def run_graph(
             import shutil
 
             shutil.rmtree(logs, ignore_errors=True)
+
+
+#: SCHED_FIFO priority offsets above ``rt_priority`` per node (the control path first).
+RT_OFFSETS = {"plant": 2, "controller": 1, "observer": 1, "pid": 1, "recorder": 0}
+
+
+def set_realtime_priority(procs: ProcessSet, base: int) -> list[str]:
+    """Give every thread of the node processes a SCHED_FIFO priority (``base`` + offset).
+
+    Returns the problems (empty when all succeeded); needs CAP_SYS_NICE (root). The kernel's
+    RT throttling (``sched_rt_runtime_us``) still leaves the rest of the machine its share.
+    """
+    problems = []
+    for name, p in procs.procs.items():
+        prio = base + RT_OFFSETS.get(name, 0)
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{p.pid}/task")]
+        except OSError as exc:
+            problems.append(f"{name}: {exc}")
+            continue
+        for tid in tids:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+            except (OSError, AttributeError) as exc:
+                problems.append(f"{name}: {exc}")
+                break
+    return problems
 
 
 def _check_alive(procs: ProcessSet, when: str, only: list[str] | None = None) -> None:
