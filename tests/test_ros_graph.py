@@ -122,6 +122,18 @@ def test_realtime_mpc_keeps_deadlines(tmp_path_factory):
     # the stamps are the plant's wall-clock ticks
     st = run.joint(T.MEASUREMENT).stamp_ns
     assert abs(st[0] * 1e-9 - time.time()) < 600
+    # the plant's own measurement-to-command latency, once per command (applied_command velocity)
+    ap = run.joint(T.APPLIED_COMMAND)
+    o = np.argsort(ap.stamp_ns)
+    age_ticks = np.round(ap.position[o, 0] / 1e-3)
+    lat = ap.velocity[o, 0]
+    ok = np.isfinite(age_ticks) & np.isfinite(lat)
+    answered_tick = (np.arange(len(ap)) - age_ticks)[ok]   # a new command: a new answered tick
+    new = np.r_[True, np.diff(answered_tick) != 0]
+    plant_lat_us = lat[ok][new] * 1e6
+    assert plant_lat_us.size > 0.8 * sc.n_plant_steps and np.all(plant_lat_us > 0)
+    print(f"\nplant-side latency median {np.median(plant_lat_us):.0f} us, p99 "
+          f"{np.percentile(plant_lat_us, 99):.0f} us")
     print(f"\nrealtime 2 s: on time {m['on_time_fraction']:.4f}, latency median "
           f"{m['latency_median_us']:.0f} us, p99 {m['latency_p99_us']:.0f} us, late "
           f"{m['late_commands']}, lost {m['messages_lost']}, tick gaps {m['plant_tick_gaps']}")
@@ -177,3 +189,32 @@ def test_online_replay_is_recorded_again(lockstep_mpc, tmp_path):
     orig = {(m.topic, m.data) for m in iter_raw_messages(res.bag, topics)}
     again = {(m.topic, m.data) for m in iter_raw_messages(bag)}
     assert again == orig
+
+
+def test_two_runs_at_once_do_not_see_each_other(tmp_path):
+    """Each run leases its own domain (localhost discovery): both equal the in-process loop."""
+    import threading
+
+    sc = [Scenario(controller="pid", duration_s=0.3),
+          Scenario(controller="pid", duration_s=0.3, step_rad=0.3)]
+    out: dict[int, object] = {}
+
+    def go(i):
+        try:
+            out[i] = L.run_graph(sc[i], mode="lockstep", bag=tmp_path / f"run{i}.mcap")
+        except Exception as exc:  # noqa: BLE001 - reported below
+            out[i] = exc
+
+    threads = [threading.Thread(target=go, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=300)
+    for i in range(2):
+        assert isinstance(out[i], L.RunResult), out[i]
+    assert out[0].domain_id != out[1].domain_id
+    for i in range(2):
+        run = read_run(out[i].bag)
+        assert run.topics[T.MEASUREMENT].count == sc[i].n_plant_steps  # no foreign messages
+        assert run.topics[T.REFERENCE].count == 1
+        _compare_metrics(run_metrics(run), simulate(sc[i]).metrics)

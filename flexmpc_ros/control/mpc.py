@@ -42,12 +42,14 @@ DARE, minus the stage cost of the last predicted state that the sum already coun
     unconstrained problem with ``hc = hp``).
 
 The tail ignores the constraints: with the MPC's own move weight it believes it can brake with
-any torque and the predicted approach is too fast (on the flexible four-bar at ``hp = 55`` the
-overshoot *grows* with the ``"lqr"`` tail). A larger ``terminal_r`` in ``"lqr_moves"``
-makes the assumed tail reverse the torque slowly, about as slowly as the torque limit forces
-the real one to, which is what removes the overshoot at the short horizon. Per step the terminal
-cost changes nothing: it adds a constant to the Hessian and terms in ``x_hat``, ``tau_prev`` and
-``r`` to the gradient's precomputed map. With ``delay_steps = 1`` the tail ignores the delay.
+any torque, and the predicted approach is too fast. On the flexible four-bar (scenario S0,
+``hp = 55``, default stage weights) the overshoot is 13 % without terminal cost, 9 % with the
+exact ``"lqr_moves"`` tail (``terminal_r = w_dtau``), 3.7 to 7 % with ``"lqr"`` tails, and
+1.9 % with ``"lqr_moves"`` and ``terminal_r = 200``: a large move weight makes the assumed tail
+reverse the torque slowly, about as slowly as the torque limit forces the real one to.
+Per step the terminal cost changes nothing: it adds a constant to the Hessian and terms in
+``x_hat``, ``tau_prev`` and ``r`` to the gradient's precomputed map. With ``delay_steps = 1``
+the tail ignores the delay.
 
 The soft constraints share one slack per signal (the largest violation over the horizon) with an
 exact :math:`\ell_1` penalty plus a small quadratic, so the QP is always feasible and the
@@ -174,6 +176,16 @@ class MpcConfig:
     Weights are per prediction step, in the units of the squared signal; only their ratios
     matter (the QP is normalized internally). The soft-constraint weights are in the same cost
     units as the tracking term. Limits set to ``inf`` are absent from the QP.
+
+    The default weights were tuned on scenario S0 (0.5 rad step, nonlinear plant, Kalman
+    observer with ``convergence_radius = 1``, Ts = 1 ms, hp = 55, hc = 5): with the
+    ``"lqr_moves"`` terminal cost, ``w_dtau = 0.25``, ``terminal_r = 200`` and ``w_u10 = 1e3``
+    give 1.9 % overshoot and |u10| below 0.1 / 0.02 mm after 228 / 366 ms, and stay stable
+    under the benchmark's mismatches except a plant crank 20 % longer than the model (a 124 Hz
+    mode of the model at 89 Hz in the plant). A larger move weight (0.35, ``terminal_r = 250``)
+    keeps that case stable too, at 2.6 % overshoot and 489 ms to 0.02 mm. Without terminal cost
+    the 55-step horizon overshoots about 14 % (the plan accelerates too long to brake within
+    the torque limit).
     """
 
     hp: int = _f(55, "prediction horizon H_p", "steps", 1, 5000)
@@ -183,7 +195,7 @@ class MpcConfig:
                     0.0, 1e15)
     w_u10: float = _f(1.0e3, "weight on the squared mid-span deflection u10_local^2", "1/m^2",
                       0.0, 1e20)
-    w_dtau: float = _f(5.0e-2, "weight on the squared torque move dtau^2 (> 0: keeps the "
+    w_dtau: float = _f(0.25, "weight on the squared torque move dtau^2 (> 0: keeps the "
                        "Hessian positive definite)", "1/(N m)^2", 0.0, 1e15, lo_open=True)
     w_tau: float = _f(0.0, "weight on the squared torque tau^2 over the prediction horizon",
                       "1/(N m)^2", 0.0, 1e15)
@@ -237,7 +249,7 @@ class MpcConfig:
                             "or 'none'")
     terminal_scale: float = _f(1.0, "factor on the terminal weight (1: the LQ cost-to-go)", "",
                                0.0, 1e6)
-    terminal_r: float = _f(100.0, "input weight of the terminal LQ tail: on dtau^2 for "
+    terminal_r: float = _f(200.0, "input weight of the terminal LQ tail: on dtau^2 for "
                            "'lqr_moves' (w_dtau: the MPC's own cost continued; larger: the tail "
                            "reverses the torque as slowly as the torque limit forces it to), "
                            "on tau^2 for 'lqr'", "1/(N m)^2", 0.0, 1e15, lo_open=True)

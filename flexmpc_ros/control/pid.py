@@ -54,15 +54,15 @@ class PidConfig:
     """
 
     # defaults tuned on scenario S0 (nonlinear plant) to move the crank about as fast as the MPC,
-    # as the paper did: rise 79 ms, overshoot 55 %, |u10| < 0.02 mm after 3.07 s
-    # (`flexmpc simulate --controller pid`). Higher gains excite the 545 Hz hub wind-up mode,
-    # above the 500 Hz Nyquist frequency, and lose stability (kp = 10, kd = 0.35 diverges).
+    # as the paper did: rise 134 ms (MPC 141 ms), overshoot 34.7 %, |u10| < 0.02 mm after
+    # 2.15 s (`flexmpc simulate --controller pid`). Much higher gains excite the 545 Hz hub
+    # wind-up mode, above the 500 Hz Nyquist frequency, and lose stability (kp 10, kd 0.35).
     kp: float = field(
-        default=8.0,
+        default=3.0,
         metadata={"doc": "proportional gain", "unit": "N m/rad", "min": 0.0},
     )
     ki: float = field(
-        default=1.0,
+        default=0.3,
         metadata={"doc": "integral gain", "unit": "N m/(rad s)", "min": 0.0},
     )
     kd: float = field(

@@ -196,7 +196,9 @@ class ControllerBase(FlexNode):
         }
         age = None if self.last_rx is None else time.monotonic() - self.last_rx
         values["input_age_s"] = math.nan if age is None else age
-        if self.n_in and age is not None and age > max(self.cfg.stale_after_s, 0.5):
+        # lockstep inputs pause whenever the plant waits: staleness is a realtime notion
+        if self.realtime and self.n_in and age is not None and age > max(
+                self.cfg.stale_after_s, 0.5):
             return values, (WARN, f"stale input: no {self.input_topic} for {age:.2f} s")
         now = {k: values[k] for k in ("invalid_inputs", "stale_inputs", "safe_commands")}
         news = {k: v - self._last_report.get(k, 0) for k, v in now.items()}

@@ -21,11 +21,15 @@ There is no ``ros2 launch`` here, so :func:`run_graph` does its job:
    service ``/plant/start``, which the launcher calls once the graph is connected. A node that
    exits early fails the run with the tail of its stderr; a graph not connected within
    ``connect_timeout_s`` fails it naming the nodes and the endpoints still missing.
-4. **Run and stop.** The plant exits by itself after the scenario's duration (status 0); then
+4. **Realtime scheduling.** In realtime mode, once connected, every thread of the node
+   processes can be given a SCHED_FIFO priority (``rt_priority``: plant +2, observer/controller
+   +1, recorder +0; ``flexmpc run`` does so by default where permitted), as a realtime
+   deployment would; on this shared 2-core machine that is what keeps the 1 kHz loop on time.
+5. **Run and stop.** The plant exits by itself after the scenario's duration (status 0); then
    observer/controller/PID get SIGINT, the recorder last (it drains its queues and closes the
    file). Each process that does not exit within its grace time gets SIGTERM, then SIGKILL. Every
    process started is stopped on every path (``try/finally``).
-5. **Metrics** come from the recording (:func:`flexmpc_ros.analysis.runs.run_metrics`).
+6. **Metrics** come from the recording (:func:`flexmpc_ros.analysis.runs.run_metrics`).
 """
 from __future__ import annotations
 
@@ -40,6 +44,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
@@ -156,22 +161,27 @@ def _nodes_visible(domain_id: int, probe_s: float) -> bool:
         rclpy.try_shutdown(context=ctx)
 
 
+_ENV_LOCK = threading.Lock()
+
+
 @contextlib.contextmanager
 def _discovery_env(discovery: str):
-    """rcl reads the discovery range from the environment at init: set it for this process."""
+    """rcl reads the discovery range from the environment at init: set it for this process
+    (under a lock, so that runs started from several threads do not undo each other's)."""
     key = "ROS_AUTOMATIC_DISCOVERY_RANGE"
-    old = os.environ.get(key)
-    if discovery == "localhost":
-        os.environ[key] = "LOCALHOST"
-    elif old is not None and discovery == "subnet":
-        os.environ[key] = "SUBNET"
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = old
+    with _ENV_LOCK:
+        old = os.environ.get(key)
+        if discovery == "localhost":
+            os.environ[key] = "LOCALHOST"
+        elif discovery == "subnet":
+            os.environ[key] = "SUBNET"
+        try:
+            yield
+        finally:
+            if old is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = old
 
 
 def child_env(domain_id: int, discovery: str = "localhost") -> dict[str, str]:

@@ -265,7 +265,9 @@ class ObserverNode(FlexNode):
         }
         age = None if self.last_rx is None else time.monotonic() - self.last_rx
         values["measurement_age_s"] = math.nan if age is None else age
-        if self.n_meas and age is not None and age > max(self.cfg.stale_after_s, 0.5):
+        # lockstep measurements pause whenever the plant waits: staleness is a realtime notion
+        if self.realtime and self.n_meas and age is not None and age > max(
+                self.cfg.stale_after_s, 0.5):
             return WARN, f"stale input: no measurement for {age:.2f} s", values
         now = {k: values[k] for k in ("invalid_measurements", "stale_measurements",
                                       "sync_misses", "invalid_commands")}

@@ -26,11 +26,14 @@ Modes (parameter ``mode``, read-only):
     A 1 kHz wall-clock timer; each tick applies the newest valid command (zero-order hold),
     publishes (at control instants) the measurement stamped with the tick's wall time, and
     integrates one period. A command arriving after the tick that should have applied it is
-    *late*. If the newest command answers a measurement older than ``watchdog_s``, the
-    watchdog applies zero torque (or holds, ``on_missing_command``) and reports ERROR.
+    *late*. If the newest command answers a measurement older than ``watchdog_s`` (default
+    five control periods), the watchdog applies zero torque (or holds, ``on_missing_command``)
+    and reports ERROR.
     ``applied_command``'s position is the age of the measurement the applied command answers,
     counted in plant periods (``(i - j) * 1 ms``), so that timer jitter does not blur "one
-    period old".
+    period old"; its velocity is that command's measurement-to-command latency as the plant
+    saw it (wall time of its receipt minus its stamp, s), which, unlike the recorder's receive
+    time, does not depend on how busy the recorder is.
 
 Start (parameter ``start``): ``auto`` begins once the measurement has a matched subscriber and
 the command a matched publisher; ``trigger`` waits for a call of the ``std_srvs/Trigger``
@@ -122,9 +125,10 @@ class PlantNodeConfig:
     on_missing_command: str = field(default="zero", metadata={
         "doc": "torque after a miss (lockstep) or a watchdog trip (realtime): zero or hold",
         "unit": ""})
-    watchdog_s: float = field(default=0.005, metadata={
+    watchdog_s: float = field(default=0.0, metadata={
         "doc": "realtime: apply the missing-command policy when the newest command answers a "
-        "measurement older than this", "unit": "s", "min": 1e-3, "max": 60.0})
+        "measurement older than this (0: five control periods)", "unit": "s", "min": 0.0,
+        "max": 60.0})
     max_command_age_s: float = field(default=0.05, metadata={
         "doc": "realtime: refuse commands answering measurements older than this (stale)",
         "unit": "s", "min": 1e-3, "max": 60.0})
@@ -139,8 +143,9 @@ class PlantNodeConfig:
         _choice("PlantNodeConfig.mode", self.mode, MODES)
         _choice("PlantNodeConfig.start", self.start, START_MODES)
         _choice("PlantNodeConfig.on_missing_command", self.on_missing_command, MISSING_POLICIES)
-        _positive(self, ("command_timeout_s", "watchdog_s", "max_command_age_s",
-                         "diagnostics_period_s"))
+        _positive(self, ("command_timeout_s", "max_command_age_s", "diagnostics_period_s"))
+        if not (math.isfinite(self.watchdog_s) and self.watchdog_s >= 0):
+            raise ValueError(f"PlantNodeConfig.watchdog_s must be >= 0, got {self.watchdog_s!r}")
         if not (math.isfinite(self.linger_s) and self.linger_s >= 0):
             raise ValueError(f"PlantNodeConfig.linger_s must be >= 0, got {self.linger_s!r}")
 
@@ -197,6 +202,7 @@ class PlantNode(FlexNode):
         self.u = 0.0                        # torque command held
         self.cmd_tick: int | None = None    # tick of the measurement the held command answers
         self.cmd_stamp_ns: int | None = None
+        self.cmd_latency_s = math.nan       # realtime: receipt time - stamp of the held command
         self.last_cmd_stamp_s = math.nan    # lockstep: for applied_command's age
         self.waiting_stamp: int | None = None
         self.wait_deadline = 0.0
@@ -253,6 +259,12 @@ class PlantNode(FlexNode):
         else:
             self._advance_lockstep()
 
+    @property
+    def watchdog_s(self) -> float:
+        """The watchdog time in force: the parameter, or five control periods if it is 0."""
+        w = self.cfg.watchdog_s
+        return w if w > 0 else 5 * self.kc * self.dt_s
+
     def _on_watch(self) -> None:
         """Steady 100 Hz housekeeping: auto start, lockstep timeouts, parameter updates."""
         upd = self.node_params.take_update()
@@ -302,23 +314,24 @@ class PlantNode(FlexNode):
             return self._refuse("stale" if oldest is None or stamp < oldest else "unknown_stamp")
         if self.cmd_tick is not None and tick <= self.cmd_tick:
             return self._refuse("stale")
+        if self.realtime:
+            if (self.last_meas_tick - tick) * self.dt_s > self.cfg.max_command_age_s + 1e-12:
+                return self._refuse("stale")
+        elif stamp != self.waiting_stamp:  # lockstep: only the instant waited for moves it
+            return self._refuse("stale")
         if abs(tau) > self.tau_max:
             tau = math.copysign(self.tau_max, tau)
             self.n_clamped += 1
         if self.realtime:
-            if (self.last_meas_tick - tick) * self.dt_s > self.cfg.max_command_age_s + 1e-12:
-                return self._refuse("stale")
             self.n_accepted += 1
-            self.latency.add((recv_ns - stamp) * 1e-9)
+            self.cmd_latency_s = (recv_ns - stamp) * 1e-9
+            self.latency.add(self.cmd_latency_s)
             if self.i > tick + self.kc:  # the tick that should have applied it is past
                 self.n_late += 1
             self.u = tau
             self.cmd_tick = tick
             self.cmd_stamp_ns = stamp
             return None
-        # lockstep: only the command of the instant being waited for moves the plant
-        if stamp != self.waiting_stamp:
-            return self._refuse("stale")
         self.n_accepted += 1
         self.u = tau
         self.cmd_tick = tick
@@ -348,8 +361,10 @@ class PlantNode(FlexNode):
         self.pub_state.publish(
             self.state_codec.encode(stamp_ns, d["position"], d["velocity"], d["effort"]))
 
-    def _publish_applied(self, stamp_ns: int, tau_applied: float, age_s: float) -> None:
-        self.pub_applied.publish(self.cmd_codec.encode(stamp_ns, [age_s], None, [tau_applied]))
+    def _publish_applied(self, stamp_ns: int, tau_applied: float, age_s: float,
+                         latency_s: float | None = None) -> None:
+        vel = None if latency_s is None else [latency_s]
+        self.pub_applied.publish(self.cmd_codec.encode(stamp_ns, [age_s], vel, [tau_applied]))
 
     def _step(self) -> tuple[np.ndarray, float] | None:
         """One plant period with the held command; None after a plant fault."""
@@ -416,13 +431,13 @@ class PlantNode(FlexNode):
         age = math.nan
         if self.cmd_tick is not None:
             age = (i - self.cmd_tick) * self.dt_s
-        stale = self.cmd_tick is None or age > self.cfg.watchdog_s + 1e-12
+        stale = self.cmd_tick is None or age > self.watchdog_s + 1e-12
         if stale and i > 0:
             self.n_watchdog_ticks += 1
             if not self.watchdog_active:
                 self.watchdog_active = True
                 self.get_logger().error(
-                    f"no valid command for {self.cfg.watchdog_s * 1e3:g} ms: applying "
+                    f"no valid command for {self.watchdog_s * 1e3:g} ms: applying "
                     f"{self.cfg.on_missing_command} torque")
                 self.diagnostics.publish()
             if self.cfg.on_missing_command == "zero":
@@ -442,7 +457,8 @@ class PlantNode(FlexNode):
         self.i += 1
         self.rate.tick(now)
         self._publish_state(stamp, x_start, tau)
-        self._publish_applied(stamp, tau, age)
+        self._publish_applied(stamp, tau, age, self.cmd_latency_s if self.cmd_tick is not None
+                              else math.nan)
         if self.i >= self.n_ticks:
             # no extra final state here: its stamp would be no tick's, and a recording's
             # per-tick topics are checked for holes by their common stamps
@@ -528,7 +544,7 @@ class PlantNode(FlexNode):
             return ERROR, f"plant fault: {self.fault}", values
         if self.watchdog_active:
             return ERROR, (f"watchdog: no valid command for more than "
-                           f"{self.cfg.watchdog_s * 1e3:g} ms, applying "
+                           f"{self.watchdog_s * 1e3:g} ms, applying "
                            f"{self.cfg.on_missing_command} torque"), values
         now = {k: values[k] for k in ("missed_commands", "late_commands")}
         now["refused"] = sum(self.counts.values())

@@ -32,13 +32,23 @@ PLANT_DT_S = 1e-3
 
 
 def default_mpc_config(dt_s: float = 1e-3) -> MpcConfig:
-    """The MPC tuning used for scenario S0 (see docs/results.md for how it was chosen)."""
+    """The MPC tuning for scenario S0 at control period ``dt_s``.
+
+    1 kHz: ``MpcConfig()`` (Hp 55, Hc 5, terminal LQ cost on the state and the held torque).
+    100 Hz (any period of 5 ms or more): Hp 55 and Hc 5 *steps* (550 ms of prediction) with a
+    lighter move weight and a faster tail, tuned on the nonlinear plant like the 1 kHz one.
+    """
+    if dt_s >= 5e-3:
+        return MpcConfig(hp=55, hc=5, w_u10=1e3, w_dtau=0.01, terminal_r=6.0)
     return MpcConfig()
 
 
 def default_observer_config(dt_s: float = 1e-3) -> ObserverConfig:
-    """Observer tuning for scenario S0."""
-    return ObserverConfig()
+    """Observer tuning for the closed loop: the plain steady-state Kalman filter
+    (``convergence_radius=1``). A faster observer (radius 0.8, used by the observer study)
+    converges in ~15 ms but leaves the loop unstable under the paper's L1 and E mismatches.
+    """
+    return ObserverConfig(convergence_radius=1.0)
 
 
 def default_pid_config() -> PidConfig:

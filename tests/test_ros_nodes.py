@@ -1,0 +1,197 @@
+"""Node logic in this process (no spinning, no processes): bad inputs give the defined safe
+behaviour, lockstep waits for the right command, the reference gates the controllers."""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+
+from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+
+from flexmpc_ros.model.erls import ErlsModel  # noqa: E402
+from flexmpc_ros.recording import content  # noqa: E402
+from flexmpc_ros.recording import topics as T  # noqa: E402
+from flexmpc_ros.ros.codec import JointStateCodec  # noqa: E402
+from flexmpc_ros.sim.closedloop import ControlLoop, Scenario, build_blocks  # noqa: E402
+
+TOL = {"exact": 0.0}
+MEAS = JointStateCodec(T.MEASUREMENT_NAMES)
+CMD = JointStateCodec(T.COMMAND_NAMES)
+
+
+@pytest.fixture
+def ctx():
+    c = rclpy.Context()
+    rclpy.init(context=c, domain_id=232,
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    yield c
+    rclpy.try_shutdown(context=c)
+
+
+def _capture(node, attr="pub_cmd"):
+    """Replace a publisher's publish with a list of decoded messages."""
+    out = []
+    pub = getattr(node, attr)
+    codec = JointStateCodec(("x",))
+    pub.publish = lambda data: out.append(codec.decode(data))
+    return out
+
+
+def _reference(node, q_ref):
+    msg = JointState()
+    msg.name = list(T.COMMAND_NAMES)
+    msg.position = [q_ref]
+    node.reference._on_msg(msg)
+
+
+def test_observer_lockstep_waits_for_the_previous_command(ctx):
+    from flexmpc_ros.ros.observer_node import ObserverNode
+
+    node = ObserverNode(context=ctx, start_parameter_services=False)
+    est = _capture(node, "pub_est")
+    ref = build_blocks(Scenario(), with_plant=False)
+    ys = [np.array([0.001 * k, 1e-5 * k]) for k in range(4)]
+    us = [0.5, -0.25, 1.0]
+    try:
+        node._on_measurement(MEAS.encode(0, ys[0]))             # first: no command needed
+        assert len(est) == 1
+        node._on_measurement(MEAS.encode(1_000_000, ys[1]))     # needs the command of t0
+        assert len(est) == 1 and node.pending is not None         # waits
+        node._on_command(CMD.encode(0, None, None, [us[0]]))     # now it can go
+        assert len(est) == 2 and node.pending is None
+        node._on_command(CMD.encode(1_000_000, None, None, [us[1]]))
+        node._on_measurement(MEAS.encode(2_000_000, ys[2]))     # command already there
+        assert len(est) == 3
+        # the same estimates as the in-process loop
+        ref.observer.step(ys[0], 0.0)
+        ref.observer.step(ys[1], us[0])
+        ref.observer.step(ys[2], us[1])
+        nominal = ErlsModel(ref.scenario.model)
+        want = content.state_estimate(2_000_000, nominal, ref.observer)
+        np.testing.assert_array_equal(est[-1].position, want["position"])
+        np.testing.assert_array_equal(est[-1].velocity, want["velocity"])
+        assert est[-1].stamp_ns == 2_000_000
+        # old or repeated measurements are dropped; garbage is predict-only, still finite
+        node._on_measurement(MEAS.encode(1_000_000, ys[1]))
+        assert node.n_dropped == 1 and len(est) == 3
+        node._on_command(CMD.encode(2_000_000, None, None, [0.0]))
+        node._on_measurement(MEAS.encode(3_000_000, [math.nan, 0.0]))
+        node._on_command(CMD.encode(3_000_000, None, None, [0.0]))
+        node._on_measurement(JointStateCodec(("crank",)).encode(4_000_000, [1.0]))
+        assert len(est) == 5 and node.n_invalid == 2
+        assert node.observer.n_predict_only == 2
+        assert np.all(np.isfinite(est[-1].position)) and np.all(np.isfinite(est[-1].velocity))
+        node._on_command(CMD.encode(5, None, None, [math.inf]))  # refused, counted
+        assert node.n_bad_commands == 1
+    finally:
+        node.destroy_node()
+
+
+def test_observer_sync_timeout_uses_the_newest_command(ctx):
+    from flexmpc_ros.ros.observer_node import ObserverNode
+
+    node = ObserverNode(context=ctx, start_parameter_services=False,
+                        parameter_overrides=[Parameter("sync_timeout_s", value=0.01)])
+    est = _capture(node, "pub_est")
+    try:
+        node._on_measurement(MEAS.encode(0, [0.0, 0.0]))
+        node._on_measurement(MEAS.encode(1_000_000, [0.0, 0.0]))
+        assert node.pending is not None
+        time.sleep(0.02)
+        node._on_timer()
+        assert node.pending is None and node.n_sync_miss == 1 and len(est) == 2
+    finally:
+        node.destroy_node()
+
+
+def test_mpc_node_answers_like_the_inprocess_loop_and_guards_inputs(ctx):
+    from flexmpc_ros.ros.controller_node import MpcNode
+
+    node = MpcNode(context=ctx, start_parameter_services=False)
+    cmds = _capture(node)
+    blocks = build_blocks(Scenario(), with_plant=False)
+    loop = ControlLoop(blocks)
+    nominal = ErlsModel(blocks.scenario.model)
+    est_codec = JointStateCodec(content.state_estimate_names(nominal, blocks.observer))
+    try:
+        y = np.array([0.0, 0.0])
+        loop.command(y, 0.5)  # steps the reference observer too
+        msg = content.state_estimate(0, nominal, blocks.observer)
+        data = est_codec.encode(0, msg["position"], msg["velocity"])
+        node._on_input(data)                      # lockstep, no reference yet: waits
+        assert cmds == [] and node.pending is not None
+        _reference(node, 0.5)                     # the reference releases it
+        assert len(cmds) == 1 and cmds[0].stamp_ns == 0
+        assert cmds[0].effort[0] == loop.u_prev   # bit for bit the in-process command
+        # wrong names -> the safe command (zero), stamped with the estimate's stamp
+        bad = JointStateCodec(("q",)).encode(1_000_000, [0.0], [0.0])
+        node._on_input(bad)
+        assert cmds[-1].effort[0] == 0.0 and cmds[-1].stamp_ns == 1_000_000
+        assert node.n_invalid == 1 and node.n_safe == 1
+        # a non-finite estimate: the MPC's own fallback, finite and within the limit
+        pos = np.array(msg["position"])
+        pos[0] = math.nan
+        pos[1] = math.nan
+        node._on_input(est_codec.encode(2_000_000, pos, msg["velocity"]))
+        tau = cmds[-1].effort[0]
+        assert math.isfinite(tau) and abs(tau) <= node.mpc.config.tau_max_nm
+        assert node.mpc.n_invalid_inputs == 1
+        # a reference that is not [crank] with one finite position is refused
+        m = JointState()
+        m.name = ["crank"]
+        m.position = [math.nan]
+        node.reference._on_msg(m)
+        assert node.reference.n_refused == 1 and node.reference.q_ref_rad == 0.5
+    finally:
+        node.destroy_node()
+
+
+def test_realtime_controller_answers_stale_estimates_with_the_safe_command(ctx):
+    from flexmpc_ros.ros.controller_node import MpcNode
+
+    node = MpcNode(context=ctx, start_parameter_services=False, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("safe_command", value="hold"),
+        Parameter("stale_after_s", value=0.005)])
+    cmds = _capture(node)
+    blocks = build_blocks(Scenario(), with_plant=False)
+    nominal = ErlsModel(blocks.scenario.model)
+    est_codec = JointStateCodec(content.state_estimate_names(nominal, blocks.observer))
+    msg = content.state_estimate(0, nominal, blocks.observer)
+    try:
+        now = time.time_ns()
+        node._on_input(est_codec.encode(now, msg["position"], msg["velocity"]))
+        assert cmds[-1].effort[0] == 0.0 and node.n_safe == 1  # no reference yet: safe
+        _reference(node, 0.5)
+        node._on_input(est_codec.encode(time.time_ns(), msg["position"], msg["velocity"]))
+        fresh = cmds[-1].effort[0]
+        assert fresh != 0.0
+        old = time.time_ns() - 50_000_000  # 50 ms old
+        node._on_input(est_codec.encode(old, msg["position"], msg["velocity"]))
+        assert node.n_stale == 1 and cmds[-1].effort[0] == fresh  # "hold"
+        assert cmds[-1].stamp_ns == old
+    finally:
+        node.destroy_node()
+
+
+def test_pid_node_matches_the_inprocess_pid_and_guards_inputs(ctx):
+    from flexmpc_ros.ros.pid_node import PidNode
+
+    node = PidNode(context=ctx, start_parameter_services=False)
+    cmds = _capture(node)
+    ref = build_blocks(Scenario(controller="pid"), with_plant=False).pid
+    try:
+        _reference(node, 0.5)
+        for k, q in enumerate([0.0, 0.01, 0.03]):
+            node._on_input(MEAS.encode(k * 1_000_000, [q, 0.0]))
+            assert cmds[-1].effort[0] == ref.step(0.5, q, 1e-3)
+        node._on_input(JointStateCodec(("crank",)).encode(9, [0.1]))   # wrong names
+        assert cmds[-1].effort[0] == 0.0 and node.n_invalid == 1
+        node._on_input(MEAS.encode(10, [math.nan, 0.0]))                # PID holds its output
+        assert cmds[-1].effort[0] == ref.last_output_nm and node.pid.n_invalid_inputs == 1
+    finally:
+        node.destroy_node()
