@@ -72,13 +72,15 @@ class TestGraph:
         while time.monotonic() - t0 < s:
             self.ex.spin_once(timeout_sec=0.01)
 
-    def trigger_plant(self, status, expected: dict[str, int]) -> None:
-        """Call /plant/start once the plant reports the expected matched endpoints."""
+    def trigger_plant(self, status, expected: dict[str, int], publishers=()) -> None:
+        """Call /plant/start once the plant reports the expected matched endpoints and the
+        test's own publishers have matched their subscribers (both sides, no start race)."""
         from std_srvs.srv import Trigger
 
         def matched():
             st = status()
-            return all(st.get(f"matched {k}") == str(v) for k, v in expected.items())
+            return all(st.get(f"matched {k}") == str(v) for k, v in expected.items()) and all(
+                p.get_subscription_count() > 0 for p in publishers)
 
         assert self.spin_until(matched), f"plant endpoints not matched: {status()}"
         client = self.node.create_client(Trigger, "/plant/start")
@@ -233,6 +235,11 @@ class FakeController:
 
         graph.node.create_subscription(DiagnosticArray, T.DIAGNOSTICS, self.on_diag, 100)
 
+    def start_plant(self, graph) -> None:
+        graph.trigger_plant(lambda: self.status, {f"pub {T.APPLIED_COMMAND}": 1,
+                                                  f"pub {T.MEASUREMENT}": 1,
+                                                  f"sub {T.TORQUE_COMMAND}": 1}, [self.pub])
+
     def wait_done(self, graph, n_applied: int) -> None:
         """Take what is still queued: the plant's last status and all applied commands."""
         assert graph.spin_until(lambda: self.status.get("state") in ("finished", "fault")
@@ -273,7 +280,8 @@ def test_plant_refuses_garbage_and_clamps(graph):
 
     fake = FakeController(graph, script)
     plant = graph.start("plant_node", "mode:=lockstep", f"duration_s:={n / 1000}",
-                        "command_timeout_s:=5.0")
+                        "command_timeout_s:=5.0", "start:=trigger")
+    fake.start_plant(graph)
     assert graph.spin_until(lambda: plant.poll() is not None), "plant did not finish"
     assert plant.returncode == 0, plant.stderr.read().decode()
     fake.wait_done(graph, n)
@@ -297,7 +305,8 @@ def test_lockstep_plant_counts_a_silent_controller_as_misses(graph):
 
     fake = FakeController(graph, script)
     plant = graph.start("plant_node", "mode:=lockstep", f"duration_s:={n / 1000}",
-                        "command_timeout_s:=0.2", "on_missing_command:=zero")
+                        "command_timeout_s:=0.2", "on_missing_command:=zero", "start:=trigger")
+    fake.start_plant(graph)
     assert graph.spin_until(lambda: plant.poll() is not None)
     assert plant.returncode == 0, plant.stderr.read().decode()
     fake.wait_done(graph, n)
@@ -317,9 +326,7 @@ def test_realtime_watchdog_applies_zero_torque(graph):
     plant = graph.start("plant_node", "mode:=realtime", f"duration_s:={n_ticks / 1000}",
                         f"watchdog_s:={watchdog_s}", "on_missing_command:=zero",
                         "start:=trigger")
-    graph.trigger_plant(lambda: fake.status, {f"pub {T.APPLIED_COMMAND}": 1,
-                                              f"pub {T.MEASUREMENT}": 1,
-                                              f"sub {T.TORQUE_COMMAND}": 1})
+    fake.start_plant(graph)
     assert graph.spin_until(lambda: plant.poll() is not None)
     assert plant.returncode == 0, plant.stderr.read().decode()
     fake.wait_done(graph, n_ticks)

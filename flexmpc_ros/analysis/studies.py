@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from flexmpc_ros.control.observer import KalmanObserver
+from flexmpc_ros.control.observer import KalmanObserver, ObserverConfig
 from flexmpc_ros.model.erls import FOLLOWER, ErlsModel
 from flexmpc_ros.params import PlantParams
 from flexmpc_ros.sim.closedloop import Scenario, controller_model, simulate
@@ -395,7 +395,11 @@ def observer_study(t_s, tau_nm, x_true, params: PlantParams, q0_rad: float = 0.0
         raise ValueError(
             f"model and observer state names differ: {model.state_names} vs {sys.state_names}"
         )
-    obs = KalmanObserver(sys, sc.observer_config())
+    # the paper's figures show how fast the observer converges: use the fast setting
+    # (ObserverConfig's default, error poles within |z| < 0.8); the closed loop runs the plain
+    # Kalman filter (radius 1, closedloop.default_observer_config) because the fast one loses
+    # robustness to the L1 and E mismatches
+    obs = KalmanObserver(sys, ObserverConfig())
     t = np.asarray(t_s, dtype=float)
     x_true = np.asarray(x_true, dtype=float)
     dt = float(sys.dt_s)
