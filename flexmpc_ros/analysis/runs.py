@@ -50,7 +50,8 @@ from ..recording.topics import (
 from ..sim.metrics import compute_metrics
 
 NS_PER_S = 1e9
-PER_TICK_TOPICS = (MEASUREMENT, PLANT_STATE, APPLIED_COMMAND)
+#: topics published once per plant tick (the measurement only every control period)
+PER_TICK_TOPICS = (PLANT_STATE, APPLIED_COMMAND)
 
 
 class NoDataError(ValueError):
@@ -234,10 +235,24 @@ def realtime_metrics(run: RunData, *, on_time_tol_ticks: float = 0.5) -> dict:
     else:
         out["on_time_fraction"] = None
 
-    # latency measurement -> command as seen by the recorder
+    # latency measurement -> command: at the plant (applied_command velocity = receipt at the
+    # plant minus the answered measurement's stamp, once per new command) when recorded, else
+    # as seen by the recorder (its receive time; inflated whenever the recorder falls behind)
     cmd = run.joint(TORQUE_COMMAND)
-    if len(cmd):
+    lat_us = None
+    if len(applied) and applied.velocity.size and np.any(np.isfinite(applied.velocity)):
+        i = applied.index("crank") if applied.has("crank") else 0
+        age = applied.position[:, i]
+        lat = applied.velocity[:, i]
+        new = np.isfinite(lat) & np.isfinite(age)
+        new[1:] &= np.diff(np.nan_to_num(applied.stamp_ns - age * 1e9)) != 0
+        if np.any(new):
+            lat_us = lat[new] * 1e6
+            out["latency_source"] = "plant"
+    if lat_us is None and len(cmd):
         lat_us = (cmd.log_time_ns - cmd.stamp_ns).astype(np.float64) / 1e3
+        out["latency_source"] = "recorder"
+    if lat_us is not None:
         out["latency_median_us"] = float(np.median(lat_us))
         out["latency_p99_us"] = float(np.percentile(lat_us, 99.0))
         out["latency_max_us"] = float(np.max(lat_us))
@@ -247,6 +262,10 @@ def realtime_metrics(run: RunData, *, on_time_tol_ticks: float = 0.5) -> dict:
     else:
         out["latency_median_us"] = out["latency_p99_us"] = out["latency_max_us"] = None
         late_recorder = None
+    if len(cmd):
+        rec = (cmd.log_time_ns - cmd.stamp_ns).astype(np.float64) / 1e3
+        out["latency_recorder_median_us"] = float(np.median(rec))
+        out["latency_recorder_p99_us"] = float(np.percentile(rec, 99.0))
     plant_late = _diag_values(run, "plant", "late_commands")
     if plant_late:
         out["late_commands"] = int(plant_late[-1])
@@ -267,6 +286,13 @@ def realtime_metrics(run: RunData, *, on_time_tol_ticks: float = 0.5) -> dict:
             d = np.diff(union).astype(np.float64) / NS_PER_S
             big = d > 1.5 * tick_s
             gaps = int(np.sum(np.round(d[big] / tick_s) - 1))
+    # measurements come once per control period: the per-tick stamps on the control grid
+    # (anchored at the first measurement) must each have one
+    if present and len(meas) and ts_s:
+        m_st = np.unique(meas.stamp_ns)
+        rel = (union - m_st[0]).astype(np.float64) / NS_PER_S / ts_s
+        on_grid = union[(rel >= 0) & (np.abs(rel - np.round(rel)) < 1e-6)]
+        holes += int(np.setdiff1d(on_grid, m_st).size)
     reported = _diag_values(run, "recorder", "messages_lost")
     out["messages_lost"] = int(max(holes, max(reported) if reported else 0))
     out["messages_lost_holes"] = holes

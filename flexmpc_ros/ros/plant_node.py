@@ -138,9 +138,14 @@ class PlantNodeConfig:
     diagnostics_period_s: float = field(default=0.2, metadata={
         "doc": "period of the /diagnostics status (wall time)", "unit": "s", "min": 0.01,
         "max": 60.0})
+    integrator: str = field(default="auto", metadata={
+        "doc": "accurate (predictor-corrector, the in-process default), fast (no corrector: "
+        "half the CPU, q error ~4e-4 rad instead of ~3e-5) or auto (accurate in lockstep, fast "
+        "in realtime, where the step must fit the wall clock)", "unit": ""})
 
     def __post_init__(self):
         _choice("PlantNodeConfig.mode", self.mode, MODES)
+        _choice("PlantNodeConfig.integrator", self.integrator, ("auto", "accurate", "fast"))
         _choice("PlantNodeConfig.start", self.start, START_MODES)
         _choice("PlantNodeConfig.on_missing_command", self.on_missing_command, MISSING_POLICIES)
         _positive(self, ("command_timeout_s", "max_command_age_s", "diagnostics_period_s"))
@@ -158,7 +163,8 @@ class PlantNode(FlexNode):
         from ..sim.closedloop import PLANT_DT_S, build_blocks
 
         self.node_params = ConfigParameters(
-            self, PlantNodeConfig, read_only=("mode", "start", "diagnostics_period_s"))
+            self, PlantNodeConfig,
+            read_only=("mode", "start", "diagnostics_period_s", "integrator"))
         self.scenario_params = ScenarioParameters(
             self, "none", ("duration_s", "control_dt_s", "q0_rad", "torque_noise_std_nm",
                            "noise_q_std_rad", "noise_u10_std_m", "tau_max_nm", "seed"),
@@ -169,6 +175,8 @@ class PlantNode(FlexNode):
         self.realtime = cfg.mode == "realtime"
         blocks = build_blocks(replace(self.scenario, controller="none"))
         self.plant = blocks.plant
+        fast = cfg.integrator == "fast" or (cfg.integrator == "auto" and self.realtime)
+        self.plant.integrator.corrector = not fast
         self.model = self.plant.model
         self.dt_s = PLANT_DT_S
         self.dt_ns = int(round(PLANT_DT_S * 1e9))

@@ -1,0 +1,421 @@
+"""Fault injection into a running graph (``flexmpc run --inject CASE[@T_S]``) and its report.
+
+A :class:`FaultInjector` is given to :func:`flexmpc_ros.ros.launcher.run_graph` as
+``on_started``; it gets the :class:`~flexmpc_ros.ros.launcher.ProcessSet` right after the plant
+started and runs its faults in order, each at its time after the start (wall clock), blocking
+the launcher's run loop meanwhile (so a killed node is replaced before the launcher looks):
+
+- ``kill-controller`` / ``kill-observer``: SIGKILL to the node's process group; after
+  ``down_s`` the same command line (same parameter file) is started again and, once it reports
+  on ``/diagnostics``, given the run's SCHED_FIFO priority;
+- ``stop-controller-200ms``: SIGSTOP to the controller, SIGCONT 200 ms later;
+- ``garbage-commands``: for ``down_s``, invalid commands on ``/flexmpc/torque_command`` at
+  1 kHz (non-finite, wrong size, wrong joint name, malformed CDR), beside the controller's;
+- ``kill-plant`` (programmatic only: the run then fails): SIGKILL to the plant, then the CPU
+  use of the observer and controller over ``cpu_window_s`` is measured from
+  ``/proc/<pid>/stat`` and their ``/diagnostics`` statuses are kept.
+
+:func:`fault_report` turns a recording and the injector's events into figures (periods with
+zero torque, maximum command age, recovery time, torque step at the resumption, diagnostics
+counts and levels); :func:`format_report` prints them.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..recording import topics as T
+
+#: cases of ``flexmpc run --inject``
+CLI_CASES = ("kill-controller", "kill-observer", "stop-controller-200ms", "garbage-commands")
+CASES = CLI_CASES + ("kill-plant",)
+CASE_NODE = {"kill-controller": "controller", "kill-observer": "observer",
+             "stop-controller-200ms": "controller", "garbage-commands": None,
+             "kill-plant": "plant"}
+OK, WARN, ERROR = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault of a run.
+
+    Attributes
+    ----------
+    case : str
+        One of :data:`CASES`.
+    at_s : float
+        Wall time after the plant's start [s].
+    down_s : float
+        Kill cases: time until the node is started again; garbage: how long garbage is sent;
+        SIGSTOP: how long the controller is stopped [s].
+    """
+
+    case: str = field(metadata={"doc": "fault case", "unit": ""})
+    at_s: float = field(default=1.0, metadata={"doc": "time after the start", "unit": "s",
+                                               "min": 0.0, "max": 3600.0})
+    down_s: float = field(default=0.5, metadata={"doc": "fault duration", "unit": "s",
+                                                 "min": 0.0, "max": 60.0})
+
+    def __post_init__(self):
+        if self.case not in CASES:
+            raise ValueError(f"fault case must be one of {CASES}, got {self.case!r}")
+        for name in ("at_s", "down_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0.0 <= v <= 3600.0):
+                raise ValueError(f"Fault.{name} must be a finite time in 0..3600 s, got {v!r}")
+
+
+def parse_inject(text: str, duration_s: float | None = None) -> Fault:
+    """``CASE[@T_S]`` (``--inject``) as a :class:`Fault` (default time: a quarter of the run).
+
+    Raises
+    ------
+    ValueError
+        Naming the cases, or the time expected.
+    """
+    case, sep, at = str(text).partition("@")
+    case = case.strip()
+    if case not in CLI_CASES:
+        raise ValueError(f"--inject expects CASE[@T_S] with CASE one of {', '.join(CLI_CASES)}, "
+                         f"got {text!r}")
+    if sep:
+        try:
+            t = float(at)
+        except ValueError:
+            raise ValueError(f"--inject: expected a time in s after '@', got {at!r}") from None
+    else:
+        t = 0.25 * duration_s if duration_s else 1.0
+    if duration_s is not None and not (0.0 <= t < duration_s):
+        raise ValueError(f"--inject time must be in [0, {duration_s:g}) s (the run), got {t:g}")
+    down = 0.2 if case == "stop-controller-200ms" else 0.5
+    return Fault(case, t, down)
+
+
+# ---------------------------------------------------------------------- CPU
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process (all its threads) [s], from ``/proc/<pid>/stat``."""
+    with open(f"/proc/{pid}/stat") as f:
+        text = f.read()
+    fields = text[text.rindex(")") + 2:].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_fractions(pids: dict[str, int], window_s: float = 1.0) -> dict[str, float]:
+    """Share of one core each process used over ``window_s`` of wall time."""
+    c0 = {n: cpu_seconds(p) for n, p in pids.items()}
+    t0 = time.monotonic()
+    time.sleep(window_s)
+    dt = time.monotonic() - t0
+    return {n: (cpu_seconds(p) - c0[n]) / dt for n, p in pids.items()}
+
+
+# ---------------------------------------------------------------------- watcher
+class _Watcher:
+    """An rclpy node of the injector: reads /diagnostics, publishes garbage commands."""
+
+    def __init__(self, domain_id: int):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.experimental import EventsExecutor
+        from sensor_msgs.msg import JointState
+
+        from . import launcher as L
+        from .common import pub_qos, qos
+
+        self.rclpy = rclpy
+        with L._discovery_env("localhost"):
+            self.ctx = rclpy.Context()
+            rclpy.init(context=self.ctx, domain_id=domain_id,
+                       signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("flexmpc_injector", context=self.ctx,
+                                      start_parameter_services=False)
+        self.ex = EventsExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.lock = threading.Lock()
+        self.last_rx: dict[str, float] = {}
+        self.log: list[tuple[int, str, dict]] = []  # (wall ns, node, status)
+        self.node.create_subscription(DiagnosticArray, T.DIAGNOSTICS, self._on_diag,
+                                      qos(T.DIAGNOSTICS, depth=100))
+        self.pub_cmd = self.node.create_publisher(JointState, T.TORQUE_COMMAND,
+                                                  pub_qos(T.TORQUE_COMMAND))
+        self._stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop:
+            with contextlib.suppress(Exception):
+                self.ex.spin_once(timeout_sec=0.02)
+
+    def _on_diag(self, msg) -> None:
+        now = time.time_ns()
+        with self.lock:
+            for st in msg.status:
+                level = st.level[0] if isinstance(st.level, (bytes, bytearray)) else int(st.level)
+                name = st.name.split("/")[-1].split(":")[0]
+                self.last_rx[name] = time.monotonic()
+                self.log.append((now, name, {"level": level, "message": st.message,
+                                             "values": {kv.key: kv.value for kv in st.values}}))
+
+    def wait_status(self, name: str, after: float, timeout_s: float) -> bool:
+        """Wait for a status of ``name`` received after monotonic time ``after``."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                if self.last_rx.get(name, -1.0) > after:
+                    return True
+            time.sleep(0.02)
+        return False
+
+    def send_garbage(self, duration_s: float) -> int:
+        from .codec import JointStateCodec
+
+        good = JointStateCodec(T.COMMAND_NAMES)
+        bad_name = JointStateCodec(("elbow",))
+        n = 0
+        t_end = time.monotonic() + duration_s
+        while time.monotonic() < t_end:
+            stamp = time.time_ns()
+            for data in (good.encode(stamp, None, None, [math.nan]),
+                         good.encode(stamp, None, None, []),
+                         bad_name.encode(stamp, None, None, [1.0]),
+                         b"\x00\x01\x00\x00\x01"):
+                self.pub_cmd.publish(data)
+                n += 1
+            time.sleep(0.001)
+        return n
+
+    def close(self) -> None:
+        self._stop = True
+        self.thread.join(timeout=2.0)
+        with contextlib.suppress(Exception):
+            self.ex.remove_node(self.node)
+        with contextlib.suppress(Exception):
+            self.ex.shutdown()
+        with contextlib.suppress(Exception):
+            self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.ctx)
+
+
+# ---------------------------------------------------------------------- injector
+@dataclass
+class FaultEvent:
+    """What the injector did: wall-clock times [ns] and what it measured."""
+
+    case: str
+    t_fault_ns: int
+    t_end_ns: int | None = None       # restart / SIGCONT / end of garbage
+    t_ready_ns: int | None = None     # restarted node reported on /diagnostics
+    garbage_sent: int = 0
+    cpu_fraction: dict[str, float] = field(default_factory=dict)
+    statuses: dict[str, dict] = field(default_factory=dict)  # last status per node, at the end
+    error: str | None = None
+
+
+class FaultInjector:
+    """``on_started`` hook of :func:`~flexmpc_ros.ros.launcher.run_graph` running ``faults``.
+
+    Parameters
+    ----------
+    faults : list of Fault
+        Run in order of ``at_s``.
+    rt_priority : int, optional
+        SCHED_FIFO base priority given to a restarted node (as the launcher did).
+    ready_timeout_s : float
+        How long a restarted node may take to report on /diagnostics.
+    cpu_window_s : float
+        ``kill-plant``: CPU measuring window [s].
+    """
+
+    def __init__(self, faults, rt_priority: int | None = None, ready_timeout_s: float = 20.0,
+                 cpu_window_s: float = 1.0):
+        self.faults = sorted(faults, key=lambda f: f.at_s)
+        self.rt_priority = rt_priority
+        self.ready_timeout_s = ready_timeout_s
+        self.cpu_window_s = cpu_window_s
+        self.events: list[FaultEvent] = []
+        self.t_start_ns: int | None = None
+        self.diagnostics: list[tuple[int, str, dict]] = []
+
+    def __call__(self, procs) -> None:
+        from . import launcher as L
+
+        self.t_start_ns = time.time_ns()
+        t0 = time.monotonic()
+        watcher = _Watcher(int(procs.env["ROS_DOMAIN_ID"]))
+        try:
+            for f in self.faults:
+                wait = f.at_s - (time.monotonic() - t0)
+                if wait > 0:
+                    time.sleep(wait)
+                if procs.procs["plant"].poll() is not None:
+                    self.events.append(FaultEvent(f.case, time.time_ns(),
+                                                  error="the plant had already finished"))
+                    break
+                self.events.append(self._one(f, procs, watcher, L))
+            time.sleep(0.3)  # the statuses after the last fault
+        finally:
+            with watcher.lock:
+                self.diagnostics = list(watcher.log)
+            watcher.close()
+
+    def _one(self, f: Fault, procs, watcher: _Watcher, L) -> FaultEvent:
+        name = CASE_NODE[f.case]
+        ev = FaultEvent(f.case, time.time_ns())
+        if f.case == "garbage-commands":
+            ev.garbage_sent = watcher.send_garbage(f.down_s)
+            ev.t_end_ns = time.time_ns()
+            return ev
+        proc = procs.procs.get(name)
+        if proc is None or proc.poll() is not None:
+            ev.error = f"no running {name} process"
+            return ev
+        if f.case == "stop-controller-200ms":
+            os.killpg(proc.pid, signal.SIGSTOP)
+            time.sleep(f.down_s)
+            os.killpg(proc.pid, signal.SIGCONT)
+            ev.t_end_ns = time.time_ns()
+            return ev
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.popen.wait(timeout=5.0)
+        if f.case == "kill-plant":
+            pids = {n: p.pid for n, p in procs.procs.items()
+                    if n not in ("plant",) and p.poll() is None}
+            ev.cpu_fraction = cpu_fractions(pids, self.cpu_window_s)
+            ev.t_end_ns = time.time_ns()
+            with watcher.lock:
+                ev.statuses = {n: st for _t, n, st in watcher.log}
+            return ev
+        time.sleep(f.down_s)
+        t_restart = time.monotonic()
+        procs.start(name, proc.argv)  # same command line and parameter file
+        ev.t_end_ns = time.time_ns()
+        if watcher.wait_status(name, t_restart, self.ready_timeout_s):
+            ev.t_ready_ns = time.time_ns()
+            if self.rt_priority:
+                L.set_realtime_priority(procs, int(self.rt_priority))
+        else:
+            ev.error = f"the restarted {name} did not report within {self.ready_timeout_s:g} s"
+        return ev
+
+
+# ---------------------------------------------------------------------- report
+def _diag_between(run, t0_ns: int, t1_ns: int) -> list[tuple[int, str, dict]]:
+    out = []
+    for d in run.diagnostics:
+        if t0_ns <= d.log_time_ns <= t1_ns:
+            for st in d.statuses:
+                out.append((d.log_time_ns, st["name"].split("/")[-1].split(":")[0], st))
+    return out
+
+
+def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: float = 1e-3,
+                 settle_ticks: int = 50) -> list[dict]:
+    """Figures of each fault from the recording (``applied_command``, ``/diagnostics``).
+
+    Per event, over the window from the fault to the next fault (or the run's end):
+    ``zero_torque_periods`` (applied torque exactly 0), ``watchdog_periods`` (command age beyond
+    ``watchdog_s``), ``max_command_age_s``, ``first_watchdog_after_fault_s``,
+    ``recovery_s`` (from the end of the fault: restart, SIGCONT, end of garbage, to the first
+    tick from which the command age stays <= 2 periods for ``settle_ticks`` ticks),
+    ``max_dtau_after_recovery_nm`` (largest torque step per period in the 50 ticks from the
+    first command after the fault), and from /diagnostics the levels and messages per node
+    plus the plant's counters at the end of the window.
+    """
+    ap = run.joint(T.APPLIED_COMMAND)
+    o = np.argsort(ap.stamp_ns, kind="stable")
+    st = ap.stamp_ns[o]
+    tau = ap.effort[o, 0] if len(ap) else np.zeros(0)
+    age = ap.position[o, 0] if len(ap) else np.zeros(0)
+    end_ns = int(st[-1]) if st.size else 0
+    out = []
+    evs = injector.events
+    for i, ev in enumerate(evs):
+        t1 = evs[i + 1].t_fault_ns if i + 1 < len(evs) else max(end_ns, ev.t_fault_ns)
+        w = (st >= ev.t_fault_ns) & (st < t1)
+        a, u, s = age[w], tau[w], st[w]
+        rep: dict = {"case": ev.case, "t_fault_s": (ev.t_fault_ns - injector.t_start_ns) * 1e-9,
+                     "periods": int(w.sum())}
+        if ev.error:
+            rep["error"] = ev.error
+        rep["zero_torque_periods"] = int(np.sum(u == 0.0))
+        stale = ~(a <= watchdog_s + 1e-12)
+        rep["watchdog_periods"] = int(np.sum(stale))
+        rep["max_command_age_s"] = float(np.nanmax(a)) if a.size and np.isfinite(a).any() else None
+        first = np.flatnonzero(stale)
+        rep["first_watchdog_after_fault_s"] = (float((s[first[0]] - ev.t_fault_ns) * 1e-9)
+                                               if first.size else None)
+        rep["first_zero_after_stale_periods"] = None
+        if first.size:
+            z = np.flatnonzero((u == 0.0) & (np.arange(u.size) >= first[0]))
+            if z.size:
+                rep["first_zero_after_stale_periods"] = int(z[0] - first[0])
+        t_end = ev.t_end_ns or ev.t_fault_ns
+        rep["recovery_s"] = None
+        after = np.flatnonzero(s >= t_end)
+        good = (a <= 2 * dt_s + 1e-12)
+        for k in after:
+            if k + settle_ticks <= good.size and good[k:k + settle_ticks].all():
+                rep["recovery_s"] = float((s[k] - t_end) * 1e-9)
+                # the torque step from the last tick before the first fresh command on
+                k0 = int(np.flatnonzero(good[after[0]:])[0] + after[0]) if good[
+                    after[0]:].any() else k
+                seg = u[max(k0 - 1, 0):k0 + settle_ticks]
+                rep["max_dtau_after_recovery_nm"] = (float(np.max(np.abs(np.diff(seg))))
+                                                     if seg.size > 1 else 0.0)
+                break
+        if ev.garbage_sent:
+            rep["garbage_sent"] = ev.garbage_sent
+        if ev.cpu_fraction:
+            rep["cpu_fraction"] = dict(ev.cpu_fraction)
+        diag = _diag_between(run, ev.t_fault_ns, t1) or [
+            (t, n, s_) for t, n, s_ in injector.diagnostics if ev.t_fault_ns <= t <= t1]
+        levels: dict[str, dict] = {}
+        for _t, n, sts in diag:
+            d = levels.setdefault(n, {"max_level": 0, "messages": []})
+            d["max_level"] = max(d["max_level"], int(sts["level"]))
+            if sts["level"] > OK and sts["message"] not in d["messages"]:
+                d["messages"].append(sts["message"])
+        rep["diagnostics"] = levels
+        plant_last = [s_["values"] for _t, n, s_ in diag if n == "plant"]
+        if plant_last:
+            v = plant_last[-1]
+            rep["plant_counts"] = {k: v[k] for k in (
+                "watchdog_periods", "not_on_time_periods", "missed_commands", "late_commands",
+                "refused_non_finite", "refused_wrong_size", "refused_wrong_name",
+                "refused_malformed", "refused_stale", "overruns") if k in v}
+        out.append(rep)
+    return out
+
+
+def format_report(reports: list[dict]) -> str:
+    """The figures of :func:`fault_report` as text lines."""
+    lines = []
+    for r in reports:
+        lines.append(f"fault {r['case']} at {r['t_fault_s']:.3f} s"
+                     + (f" (error: {r['error']})" if r.get("error") else "") + ":")
+        for k in ("periods", "zero_torque_periods", "watchdog_periods", "max_command_age_s",
+                  "first_watchdog_after_fault_s", "recovery_s", "max_dtau_after_recovery_nm",
+                  "garbage_sent"):
+            if r.get(k) is not None:
+                v = r[k]
+                lines.append(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
+        if r.get("recovery_s") is None:
+            lines.append("  recovery_s: not recovered within the window")
+        for k, v in r.get("cpu_fraction", {}).items():
+            lines.append(f"  cpu {k}: {100 * v:.1f} % of a core")
+        for k, v in r.get("plant_counts", {}).items():
+            lines.append(f"  plant {k}: {v}")
+        names = ("OK", "WARN", "ERROR", "STALE")
+        for n, d in r.get("diagnostics", {}).items():
+            lvl = names[d["max_level"]] if d["max_level"] < 4 else str(d["max_level"])
+            msgs = "; ".join(d["messages"][:3])
+            lines.append(f"  /diagnostics {n}: worst {lvl}" + (f" ({msgs})" if msgs else ""))
+    return "\n".join(lines)
