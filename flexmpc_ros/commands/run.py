@@ -65,6 +65,10 @@ def add_arguments(p) -> None:
                    help="realtime mode: SCHED_FIFO priority of the node threads (plant N+2, "
                         "controllers N+1, recorder N) where permitted; 0: normal scheduling "
                         "(default 20)")
+    p.add_argument("--inject", default=None, metavar="CASE[@T_S]",
+                   help="realtime mode: inject a fault at T_S s of the run (kill-controller, "
+                        "kill-observer, stop-controller-200ms, garbage-commands; default time: "
+                        "a quarter of the run) and print what happened after the run")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(_parser=p)
 
@@ -92,6 +96,19 @@ def run(args) -> int:
     if not args.connect_timeout > 0:
         parser.error(f"--connect-timeout must be positive, got {args.connect_timeout}")
     bag = args.bag or _default_bag(args.controller, args.mode)
+    injector = None
+    if args.inject is not None:
+        from flexmpc_ros.ros import inject as I
+
+        if args.mode != "realtime":
+            parser.error("--inject needs --mode realtime")
+        if args.controller != "mpc" and "observer" in args.inject:
+            parser.error("--inject kill-observer needs --controller mpc")
+        try:
+            fault = I.parse_inject(args.inject, scenario.duration_s)
+        except ValueError as exc:
+            parser.error(str(exc))
+        injector = I.FaultInjector([fault], rt_priority=args.rt_priority)
 
     def on_term(signum, frame):
         raise KeyboardInterrupt
@@ -101,7 +118,7 @@ def run(args) -> int:
         res = L.run_graph(
             scenario, mode=args.mode, bag=bag, overrides=overrides, domain_id=args.domain_id,
             discovery=args.discovery, connect_timeout_s=args.connect_timeout,
-            log_dir=args.log_dir, rt_priority=args.rt_priority,
+            log_dir=args.log_dir, rt_priority=args.rt_priority, on_started=injector,
         )
     except L.LaunchError as exc:
         print(f"flexmpc run: error: {exc}", file=sys.stderr)
@@ -140,6 +157,10 @@ def run(args) -> int:
     for note in res.notes:
         print(f"flexmpc run: note: {note}", file=sys.stderr)
     status_code = 0 if res.fault is None else 1
+    fault_reports = None
+    if injector is not None:
+        fault_reports = I.fault_report(run_data, injector)
+        out["faults"] = fault_reports
     if args.json:
         emit_json(out)
         return status_code
@@ -157,5 +178,7 @@ def run(args) -> int:
                 print(f"  {key}: {metrics[key]}")
     if res.fault:
         print(f"plant fault: {res.fault}")
+    if fault_reports is not None:
+        print(I.format_report(fault_reports))
     print(f"recorded to {res.bag}")
     return status_code

@@ -180,6 +180,10 @@ class _Watcher:
         good = JointStateCodec(T.COMMAND_NAMES)
         bad_name = JointStateCodec(("elbow",))
         n = 0
+        deadline = time.monotonic() + 5.0
+        while self.pub_cmd.get_subscription_count() < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)  # the plant's subscription must have matched this publisher
+        self.matched = self.pub_cmd.get_subscription_count()
         t_end = time.monotonic() + duration_s
         while time.monotonic() < t_end:
             stamp = time.time_ns()
@@ -205,6 +209,35 @@ class _Watcher:
 
 
 # ---------------------------------------------------------------------- injector
+def _rt_call(fn, priority: int | None):
+    """``fn()`` in a new thread running SCHED_FIFO at ``priority`` (as the recorder; normal
+    scheduling if None/0 or not permitted); returns its result or raises its exception."""
+    out: dict = {}
+
+    def body():
+        if priority:
+            with contextlib.suppress(OSError, AttributeError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        try:
+            out["value"] = fn()
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+            out["error"] = exc
+
+    t = threading.Thread(target=body, daemon=True)
+    t.start()
+    t.join()
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+class _One:
+    """One process as the ``procs`` argument of :func:`launcher.set_realtime_priority`."""
+
+    def __init__(self, name, proc):
+        self.procs = {name: proc}
+
+
 @dataclass
 class FaultEvent:
     """What the injector did: wall-clock times [ns] and what it measured."""
@@ -214,6 +247,7 @@ class FaultEvent:
     t_end_ns: int | None = None       # restart / SIGCONT / end of garbage
     t_ready_ns: int | None = None     # restarted node reported on /diagnostics
     garbage_sent: int = 0
+    garbage_subscribers: int = 0      # subscriptions the garbage publisher had matched
     cpu_fraction: dict[str, float] = field(default_factory=dict)
     statuses: dict[str, dict] = field(default_factory=dict)  # last status per node, at the end
     error: str | None = None
@@ -249,7 +283,10 @@ class FaultInjector:
 
         self.t_start_ns = time.time_ns()
         t0 = time.monotonic()
-        watcher = _Watcher(int(procs.env["ROS_DOMAIN_ID"]))
+        domain = int(procs.env["ROS_DOMAIN_ID"])
+        # its middleware threads inherit the creating thread's policy: with SCHED_FIFO beside
+        # the realtime nodes it discovers them in ms instead of seconds (normal priority)
+        watcher = _rt_call(lambda: _Watcher(domain), self.rt_priority)
         try:
             for f in self.faults:
                 wait = f.at_s - (time.monotonic() - t0)
@@ -270,9 +307,12 @@ class FaultInjector:
         name = CASE_NODE[f.case]
         ev = FaultEvent(f.case, time.time_ns())
         if f.case == "garbage-commands":
-            ev.garbage_sent = watcher.send_garbage(f.down_s)
+            ev.garbage_sent = _rt_call(lambda: watcher.send_garbage(f.down_s), self.rt_priority)
+            ev.garbage_subscribers = watcher.matched
             ev.t_end_ns = time.time_ns()
             return ev
+        if name == "controller" and name not in procs.procs:
+            name = "pid"
         proc = procs.procs.get(name)
         if proc is None or proc.poll() is not None:
             ev.error = f"no running {name} process"
@@ -295,12 +335,18 @@ class FaultInjector:
             return ev
         time.sleep(f.down_s)
         t_restart = time.monotonic()
-        procs.start(name, proc.argv)  # same command line and parameter file
+        new = procs.start(name, proc.argv)  # same command line and parameter file
         ev.t_end_ns = time.time_ns()
-        if watcher.wait_status(name, t_restart, self.ready_timeout_s):
-            ev.t_ready_ns = time.time_ns()
+        ready = False
+        deadline = t_restart + self.ready_timeout_s
+        while not ready and time.monotonic() < deadline:
             if self.rt_priority:
-                L.set_realtime_priority(procs, int(self.rt_priority))
+                # from its first instruction on: at normal priority a starting process gets
+                # little CPU beside the realtime nodes (its threads inherit the policy)
+                L.set_realtime_priority(_One(name, new), int(self.rt_priority))
+            ready = watcher.wait_status(name, t_restart, 0.05)
+        if ready:
+            ev.t_ready_ns = time.time_ns()
         else:
             ev.error = f"the restarted {name} did not report within {self.ready_timeout_s:g} s"
         return ev
@@ -325,9 +371,9 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
     ``watchdog_s``), ``max_command_age_s``, ``first_watchdog_after_fault_s``,
     ``recovery_s`` (from the end of the fault: restart, SIGCONT, end of garbage, to the first
     tick from which the command age stays <= 2 periods for ``settle_ticks`` ticks),
-    ``max_dtau_after_recovery_nm`` (largest torque step per period in the 50 ticks from the
-    first command after the fault), and from /diagnostics the levels and messages per node
-    plus the plant's counters at the end of the window.
+    ``max_dtau_after_recovery_nm`` (largest torque step per period from the tick before the
+    first fresh command after the fault to the window's end), and from /diagnostics the
+    levels and messages per node plus the plant's counters at the end of the window.
     """
     ap = run.joint(T.APPLIED_COMMAND)
     o = np.argsort(ap.stamp_ns, kind="stable")
@@ -367,12 +413,13 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
                 # the torque step from the last tick before the first fresh command on
                 k0 = int(np.flatnonzero(good[after[0]:])[0] + after[0]) if good[
                     after[0]:].any() else k
-                seg = u[max(k0 - 1, 0):k0 + settle_ticks]
+                seg = u[max(k0 - 1, 0):]
                 rep["max_dtau_after_recovery_nm"] = (float(np.max(np.abs(np.diff(seg))))
                                                      if seg.size > 1 else 0.0)
                 break
         if ev.garbage_sent:
             rep["garbage_sent"] = ev.garbage_sent
+            rep["garbage_subscribers"] = ev.garbage_subscribers
         if ev.cpu_fraction:
             rep["cpu_fraction"] = dict(ev.cpu_fraction)
         diag = _diag_between(run, ev.t_fault_ns, t1) or [
@@ -403,7 +450,7 @@ def format_report(reports: list[dict]) -> str:
                      + (f" (error: {r['error']})" if r.get("error") else "") + ":")
         for k in ("periods", "zero_torque_periods", "watchdog_periods", "max_command_age_s",
                   "first_watchdog_after_fault_s", "recovery_s", "max_dtau_after_recovery_nm",
-                  "garbage_sent"):
+                  "garbage_sent", "garbage_subscribers"):
             if r.get(k) is not None:
                 v = r[k]
                 lines.append(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
