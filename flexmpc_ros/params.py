@@ -36,12 +36,14 @@ def validate_fields(obj) -> None:
             raise ValueError(f"{type(obj).__name__}.{f.name} must be a finite number, got {v!r}")
         if "min" in md and v < md["min"]:
             raise ValueError(
-                f"{type(obj).__name__}.{f.name} must be >= {md['min']} {md.get('unit', '')}".rstrip()
+                f"{type(obj).__name__}.{f.name} must be >= "
+                f"{md['min']} {md.get('unit', '')}".rstrip()
                 + f", got {v!r}"
             )
         if "max" in md and v > md["max"]:
             raise ValueError(
-                f"{type(obj).__name__}.{f.name} must be <= {md['max']} {md.get('unit', '')}".rstrip()
+                f"{type(obj).__name__}.{f.name} must be <= "
+                f"{md['max']} {md.get('unit', '')}".rstrip()
                 + f", got {v!r}"
             )
 
@@ -127,7 +129,7 @@ class ActuatorSensorConfig:
 
 
 def parse_perturbations(items: list[str] | None) -> dict[str, float]:
-    """Parse ``["L1=1.2", "m=0.7"]`` into ``{"L1": 1.2, "m": 0.7}`` (``ValueError`` on bad input)."""
+    """Parse ``["L1=1.2", "m=0.7"]`` into ``{"L1": 1.2, "m": 0.7}`` (``ValueError`` if bad)."""
     out: dict[str, float] = {}
     for item in items or []:
         name, sep, value = item.partition("=")

@@ -31,7 +31,8 @@ MATH_ONLY = textwrap.dedent(
     """
     import sys
     import flexmpc_ros.sim.closedloop, flexmpc_ros.sim.studies
-    bad = [m for m in sys.modules if m.split(".")[0] in ("rclpy", "mcap", "mcap_ros2", "matplotlib")]
+    bad = [m for m in sys.modules
+           if m.split(".")[0] in ("rclpy", "mcap", "mcap_ros2", "matplotlib")]
     assert not bad, bad
     print("ok")
     """

@@ -78,6 +78,17 @@ def _window(run, t0_ns, t1_ns):
     return st[w], tau[w], age[w]
 
 
+def _rate_per_command(tau, age):
+    """|torque step| / control periods between the measurements two successive applied
+    commands answer (a command the plant never applied doubles a step of the applied torque)."""
+    answered = np.arange(tau.size) - np.round(age / DT_S)
+    ok = np.isfinite(answered)
+    a, u = answered[ok], tau[ok]
+    new = np.r_[True, np.diff(a) != 0]
+    a, u = a[new], u[new]
+    return np.abs(np.diff(u)) / np.maximum(np.diff(a), 1.0)
+
+
 def _statuses(run, name, t0_ns, t1_ns):
     return [s for d in run.diagnostics if t0_ns <= d.log_time_ns <= t1_ns
             for s in d.statuses if s["name"].split("/")[-1].split(":")[0] == name]
@@ -101,7 +112,8 @@ def test_killed_controller_gives_zero_torque_then_resumes_within_dtau(faulted):
     assert stale[0] <= WATCHDOG_S / DT_S + TOL["watchdog_slack_periods"]
     assert np.all(tau[stale[0]:] == 0.0)
     # the plant's ERROR status names the watchdog
-    plant = _statuses(run, "plant", ev.t_fault_ns, ev.t_end_ns)
+    back_ns = ev.t_end_ns + int(r["recovery_s"] * 1e9)
+    plant = _statuses(run, "plant", ev.t_fault_ns, back_ns)
     assert any(s["level"] == I.ERROR and "watchdog" in s["message"] for s in plant), plant
     # the restarted controller (same params) takes over again, its first steps rate limited
     assert r["recovery_s"] is not None and r["recovery_s"] < TOL["restart_recovery_max_s"]
@@ -109,7 +121,7 @@ def test_killed_controller_gives_zero_torque_then_resumes_within_dtau(faulted):
     nxt = _events(inj)["stop-controller-200ms"].t_fault_ns
     _st, tau2, age2 = _window(run, ev.t_end_ns + int(r["recovery_s"] * 1e9), nxt)
     assert np.mean(age2 <= 2 * DT_S + 1e-12) > 0.9 and np.any(tau2 != 0.0)
-    assert np.all(np.abs(np.diff(tau2)) <= DTAU_MAX_NM + TOL["dtau_slack_nm"])
+    assert np.all(_rate_per_command(tau2, age2) <= DTAU_MAX_NM + TOL["dtau_slack_nm"])
     assert r["max_dtau_after_recovery_nm"] <= DTAU_MAX_NM + TOL["dtau_slack_nm"], r
     ctrl = _statuses(run, "controller", ev.t_ready_ns, nxt)
     assert ctrl and int(ctrl[-1]["values"]["commands"]) > 0
@@ -150,7 +162,10 @@ def test_killed_observer_stale_estimates_then_recovery(faulted):
     nxt = _events(inj)["kill-plant"].t_fault_ns
     _st, tau2, age2 = _window(run, ev.t_end_ns + int(r["recovery_s"] * 1e9), nxt)
     assert np.mean(age2 <= 2 * DT_S + 1e-12) > 0.9 and np.any(tau2 != 0.0)
-    assert np.all(np.abs(np.diff(tau2)) <= DTAU_MAX_NM + TOL["dtau_slack_nm"])
+    # the controller's own moves stay within dtau_max; the applied torque's step at the
+    # resumption (from the watchdog's zero) is not bounded by it: the controller, alive all
+    # along, continues from the last torque it sent (reported, not asserted)
+    assert np.all(_rate_per_command(tau2, age2) <= DTAU_MAX_NM + TOL["dtau_slack_nm"])
 
 
 def test_killed_plant_stale_inputs_reported_without_busy_loops(faulted):

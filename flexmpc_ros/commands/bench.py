@@ -101,7 +101,8 @@ def control_step_times(repeats: int) -> dict:
     return {"control_step_median_us": float(np.median(s)),
             "control_step_p99_us": float(np.percentile(s, 99)),
             "control_step_max_us": float(np.max(s)),
-            "qp_solve_median_us": float(np.median(q)), "qp_solve_p99_us": float(np.percentile(q, 99)),
+            "qp_solve_median_us": float(np.median(q)),
+            "qp_solve_p99_us": float(np.percentile(q, 99)),
             "control_steps_timed": int(s.size)}
 
 

@@ -86,9 +86,11 @@ def run(args) -> int:
     print(f"  q error: max {err['q_err_max_rad']:.3e} rad; "
           f"{'n/a' if w40 is None else f'{w40:.3f} %'} of the angle travelled (within 40 deg); "
           f"{err['q_err_pct_final']:.3f} % at the end")
-    print(f"  u10_local: peak {err['u10_peak_mm']:.3f} mm, error max {err['u10_err_max_mm']:.3f} mm "
+    print(f"  u10_local: peak {err['u10_peak_mm']:.3f} mm, "
+          f"error max {err['u10_err_max_mm']:.3f} mm "
           f"({err['u10_err_pct_of_peak']:.1f} % of the peak)")
     for b in err["by_travel"]:
-        print(f"    travel {b['from_deg']:2d}-{b['to_deg']:2d} deg: q error <= {b['q_err_pct_max']:.3f} %,"
+        print(f"    travel {b['from_deg']:2d}-{b['to_deg']:2d} deg: "
+              f"q error <= {b['q_err_pct_max']:.3f} %,"
               f" u10 error <= {b['u10_err_pct_of_peak_max']:.1f} % of peak")
     return 0

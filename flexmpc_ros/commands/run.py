@@ -28,23 +28,12 @@ HELP = ("start the ROS 2 nodes as processes, run one scenario (lockstep or realt
 
 
 def add_arguments(p) -> None:
-    from flexmpc_ros.params import PERTURBABLE
-
     p.add_argument("--controller", choices=("mpc", "pid"), default="mpc",
                    help="controller node(s): mpc (observer_node + controller_node) or pid_node")
     # the scenario options of `flexmpc simulate` (same names, same defaults: scenario S0)
-    p.add_argument("--fc", type=float, default=1000.0, metavar="HZ",
-                   help="control frequency [Hz]: 1000 / k for an integer k (plant runs at 1 kHz)")
-    p.add_argument("--hp", type=int, default=None, metavar="N", help="MPC prediction horizon")
-    p.add_argument("--hc", type=int, default=None, metavar="N", help="MPC control horizon")
-    p.add_argument("--step", type=float, default=0.5, metavar="RAD", help="reference step [rad]")
-    p.add_argument("--duration", type=float, default=4.0, metavar="S", help="simulated time [s]")
-    p.add_argument("--perturb", nargs="*", default=[], metavar="NAME=FACTOR",
-                   help="true plant parameters the controller does not know: "
-                        + ", ".join(PERTURBABLE + ("torque_gain",)))
-    p.add_argument("--torque-noise", type=float, default=0.0, metavar="STD",
-                   help="white torque noise added by the actuator [N m]")
-    p.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed")
+    from flexmpc_ros.commands.simulate import add_scenario_arguments
+
+    add_scenario_arguments(p)
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: the plant waits for every command (results equal the "
                         "in-process simulation); realtime: 1 kHz wall clock, zero-order hold")

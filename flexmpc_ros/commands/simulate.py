@@ -12,6 +12,14 @@ HELP = "in-process closed loop (scenario S0 by default); prints the metrics, opt
 
 def add_arguments(p) -> None:
     p.add_argument("--controller", choices=("mpc", "pid", "none"), default="mpc")
+    add_scenario_arguments(p)
+    p.add_argument("--out", metavar="FILE.mcap", help="write the run as a rosbag2-style MCAP")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(_parser=p)
+
+
+def add_scenario_arguments(p) -> None:
+    """The scenario options shared by ``flexmpc simulate`` and ``flexmpc run`` (defaults: S0)."""
     p.add_argument("--fc", type=float, default=1000.0, metavar="HZ",
                    help="control frequency [Hz]: 1000 / k for an integer k (plant runs at 1 kHz)")
     p.add_argument("--hp", type=int, default=None, metavar="N", help="MPC prediction horizon")
@@ -24,9 +32,6 @@ def add_arguments(p) -> None:
     p.add_argument("--torque-noise", type=float, default=0.0, metavar="STD",
                    help="white torque noise added by the actuator [N m]")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed")
-    p.add_argument("--out", metavar="FILE.mcap", help="write the run as a rosbag2-style MCAP")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(_parser=p)
 
 
 def scenario_from_args(args, parser):

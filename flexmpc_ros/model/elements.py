@@ -37,7 +37,7 @@ def shape_functions(xi: float, L: float) -> np.ndarray:
 
 def _integrate(L: float, rho: float, inner) -> np.ndarray:
     out = np.zeros((6, 6))
-    for x, w in zip(_GAUSS_X, _GAUSS_W):
+    for x, w in zip(_GAUSS_X, _GAUSS_W, strict=True):
         xi = 0.5 * (x + 1.0)
         N = shape_functions(xi, L)
         out += (0.5 * w * L * rho) * inner(N)

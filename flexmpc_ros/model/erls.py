@@ -484,7 +484,7 @@ class ErlsModel:
         return Mbar, Dbar, Kbar
 
     def output_matrix(self, q0: float) -> np.ndarray:
-        """``C`` of the outputs ``[q, u10_local]`` linearized at rest at ``q0``, ``(2, nstates)``."""
+        """``C`` of the outputs ``[q, u10_local]`` at rest at ``q0``, shape ``(2, nstates)``."""
         th3 = self.angles(q0).th[FOLLOWER]
         C = np.zeros((2, self.nstates))
         off = self.ndof
@@ -496,7 +496,9 @@ class ErlsModel:
         return C
 
     def linearize(self, q0: float = 0.0) -> LinearSystem:
-        """Continuous linear model about rest at ``q0`` (paper eq. 13-14), outputs ``[q, u10_local]``.
+        """Continuous linear model about rest at ``q0`` (paper eq. 13-14).
+
+        Outputs ``[q, u10_local]`` (q: the encoder angle).
 
         ``x' = F_lin x + G_lin tau``, ``y = H_lin x``.
         """

@@ -25,7 +25,8 @@ Why this scheme:
   Freezing the slowly varying configuration (the ERLS crank moves ~1e-2 rad per ms) puts the
   expensive part once per interval.
 * R is of order 7: at h = 0.5 ms the 39/59 Hz modes (``|z| < 0.2``) are propagated with a
-  relative error below 1e-10 per step and the 545 Hz hub mode (``|z| = 1.7``) to ~1e-4, so their very light damping is not falsified, while R is
+  relative error below 1e-10 per step and the 545 Hz hub mode (``|z| = 1.7``) to ~1e-4, so
+  their very light damping is not falsified, while R is
   L-stable (``|R(z)| -> 0``): the unresolved, physically well-damped kHz modes that every torque
   step excites decay instead of ringing. The trapezoidal rule (A- but not L-stable) keeps them
   ringing at the step's Nyquist frequency and corrupts the velocities the tangents use.
@@ -160,7 +161,7 @@ class FrozenTangentIntegrator:
         """
         nd = Mb.shape[0]
         terms = []
-        for zi, ri in zip(self._poles, self._residues):
+        for zi, ri in zip(self._poles, self._residues, strict=True):
             cst = h / zi
             lu, piv, info = zgetrf(Mb + cst * Db + (cst * cst) * Kb)
             if info != 0:

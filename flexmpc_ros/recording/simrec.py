@@ -45,9 +45,8 @@ class SimRecorder:
         ns = _ns(t_s)
         self.bag.write(topics.MEASUREMENT, content.measurement(ns, y), ns)
         if blocks.observer is not None:
-            self.bag.write(
-                topics.STATE_ESTIMATE, content.state_estimate(ns, self._nominal, blocks.observer), ns
-            )
+            est = content.state_estimate(ns, self._nominal, blocks.observer)
+            self.bag.write(topics.STATE_ESTIMATE, est, ns)
         self.bag.write(topics.TORQUE_COMMAND, content.command(ns, u), ns)
         self._last_cmd_stamp_s = t_s
         if t_s + 1e-12 >= self._next_diag_s:

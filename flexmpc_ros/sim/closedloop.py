@@ -23,7 +23,7 @@ from flexmpc_ros.control.observer import KalmanObserver, ObserverConfig
 from flexmpc_ros.control.pid import PidConfig, PidController
 from flexmpc_ros.model.erls import ErlsModel
 from flexmpc_ros.model.plant import PlantEmulator
-from flexmpc_ros.params import ActuatorSensorConfig, PlantParams, PERTURBABLE
+from flexmpc_ros.params import PERTURBABLE, ActuatorSensorConfig, PlantParams
 from flexmpc_ros.sim.metrics import compute_metrics
 
 CONTROLLERS = ("mpc", "pid", "none")
@@ -83,7 +83,8 @@ class Scenario:
         ticks = self.control_dt_s / PLANT_DT_S
         if not (self.control_dt_s > 0 and abs(ticks - round(ticks)) < 1e-9 and round(ticks) >= 1):
             raise ValueError(
-                f"control_dt_s must be a positive multiple of {PLANT_DT_S} s, got {self.control_dt_s}"
+                f"control_dt_s must be a positive multiple of {PLANT_DT_S} s, "
+                f"got {self.control_dt_s}"
             )
         if not (self.duration_s > 0):
             raise ValueError(f"duration_s must be positive, got {self.duration_s}")

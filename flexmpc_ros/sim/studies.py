@@ -28,8 +28,10 @@ def model_facts(params: PlantParams, q0_rad: float = 0.0) -> dict:
         "frequencies_hz": [float(f) for f in free[1:]],
         "rigid_mode_hz": float(free[0]),
         "frequencies_locked_hz": [float(f) for f in locked],
-        "damping_ratios": [float(0.5 * (params.alpha / (2 * np.pi * f) + params.beta * 2 * np.pi * f))
-                           for f in free[1:]],
+        "damping_ratios": [
+            float(0.5 * (params.alpha / (2 * np.pi * f) + params.beta * 2 * np.pi * f))
+            for f in free[1:]
+        ],
         "link_angles_rad": list(ang.th),
         "mesh": [params.n_el_crank, params.n_el_coupler, params.n_el_follower],
     }
