@@ -19,6 +19,7 @@ demo: $(STAMP)
 	$(BIN)/flexmpc demo --out out/demo
 
 test: $(STAMP)
+	$(BIN)/ruff check flexmpc_ros tests
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
