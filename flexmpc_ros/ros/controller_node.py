@@ -172,6 +172,9 @@ class ControllerBase(FlexNode):
         self.safe_sent = True
         self._publish(stamp, tau)
 
+    _last_input_ns: int | None = None
+    n_resumes: int = 0
+
     def _is_stale(self, stamp: int) -> bool:
         return self.realtime and (wall_ns() - stamp) * 1e-9 > self.cfg.stale_after_s
 
@@ -185,6 +188,7 @@ class ControllerBase(FlexNode):
             "invalid_inputs": self.n_invalid,
             "stale_inputs": self.n_stale,
             "safe_commands": self.n_safe,
+            "resumes_after_gap": self.n_resumes,
             "no_reference": self.n_no_reference,
             "has_reference": self.reference.q_ref_rad is not None,
             "q_ref_rad": math.nan if self.reference.q_ref_rad is None else self.reference.q_ref_rad,
@@ -287,6 +291,14 @@ class MpcNode(ControllerBase):
         x = state_from_estimate(m.position, m.velocity, self.n_elastic)
         t0 = time.perf_counter()
         u_prev = self.last_cmd if self.safe_sent else None
+        now = wall_ns()
+        if (self.realtime and self._last_input_ns is not None
+                and (now - self._last_input_ns) * 1e-9 > self.cfg.stale_after_s):
+            # after an input gap the plant's watchdog has been applying zero torque: plan the
+            # next moves from there (within dtau_max), not from our last command
+            u_prev = 0.0
+            self.n_resumes += 1
+        self._last_input_ns = now
         res = self.mpc.step(x, q_ref, u_prev)
         self.safe_sent = False
         self._publish(stamp, res.tau_nm)

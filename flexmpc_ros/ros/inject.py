@@ -6,8 +6,8 @@ started and runs its faults in order, each at its time after the start (wall clo
 the launcher's run loop meanwhile (so a killed node is replaced before the launcher looks):
 
 - ``kill-controller`` / ``kill-observer``: SIGKILL to the node's process group; after
-  ``down_s`` the same command line (same parameter file) is started again and, once it reports
-  on ``/diagnostics``, given the run's SCHED_FIFO priority;
+  ``down_s`` the same command line (same parameter file) is started again, at normal
+  priority, and given its SCHED_FIFO priority once it reports on ``/diagnostics``;
 - ``stop-controller-200ms``: SIGSTOP to the controller, SIGCONT 200 ms later;
 - ``garbage-commands``: for ``down_s``, invalid commands on ``/flexmpc/torque_command`` at
   1 kHz (non-finite, wrong size, wrong joint name, malformed CDR), beside the controller's;
@@ -174,15 +174,27 @@ class _Watcher:
             time.sleep(0.02)
         return False
 
+    def plant_matched(self, key: str) -> int:
+        """The plant's last reported count of matched endpoints ``key``."""
+        with self.lock:
+            for _t, name, st in reversed(self.log):
+                if name == "plant" and key in st["values"]:
+                    return int(st["values"][key])
+        return 0
+
     def send_garbage(self, duration_s: float) -> int:
         from .codec import JointStateCodec
 
         good = JointStateCodec(T.COMMAND_NAMES)
         bad_name = JointStateCodec(("elbow",))
         n = 0
+        key = f"matched sub {T.TORQUE_COMMAND}"
         deadline = time.monotonic() + 5.0
-        while self.pub_cmd.get_subscription_count() < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)  # the plant's subscription must have matched this publisher
+        while time.monotonic() < deadline:
+            # the plant must have matched it: its status counts the controller's and this one
+            if self.plant_matched(key) >= 2 and self.pub_cmd.get_subscription_count() >= 2:
+                break
+            time.sleep(0.01)
         self.matched = self.pub_cmd.get_subscription_count()
         t_end = time.monotonic() + duration_s
         while time.monotonic() < t_end:
@@ -209,9 +221,9 @@ class _Watcher:
 
 
 # ---------------------------------------------------------------------- injector
-def _rt_call(fn, priority: int | None):
-    """``fn()`` in a new thread running SCHED_FIFO at ``priority`` (as the recorder; normal
-    scheduling if None/0 or not permitted); returns its result or raises its exception."""
+def _in_thread(fn, priority: int | None):
+    """``fn()`` in a new thread running SCHED_FIFO at ``priority`` (unchanged if None, 0 or not
+    permitted), so that the threads it creates inherit that policy; returns its result."""
     out: dict = {}
 
     def body():
@@ -261,7 +273,10 @@ class FaultInjector:
     faults : list of Fault
         Run in order of ``at_s``.
     rt_priority : int, optional
-        SCHED_FIFO base priority given to a restarted node (as the launcher did).
+        The run's SCHED_FIFO base priority: the injector's own threads run one below it.
+    restart_rt : bool
+        Give a restarted node its SCHED_FIFO priority once it reports on /diagnostics (at
+        normal priority beside the realtime nodes it does not keep up).
     ready_timeout_s : float
         How long a restarted node may take to report on /diagnostics.
     cpu_window_s : float
@@ -269,16 +284,22 @@ class FaultInjector:
     """
 
     def __init__(self, faults, rt_priority: int | None = None, ready_timeout_s: float = 20.0,
-                 cpu_window_s: float = 1.0):
+                 cpu_window_s: float = 1.0, restart_rt: bool = True):
         self.faults = sorted(faults, key=lambda f: f.at_s)
         self.rt_priority = rt_priority
         self.ready_timeout_s = ready_timeout_s
+        self.restart_rt = restart_rt
         self.cpu_window_s = cpu_window_s
         self.events: list[FaultEvent] = []
         self.t_start_ns: int | None = None
         self.diagnostics: list[tuple[int, str, dict]] = []
+        # the injector's own threads: below every node (the recorder has rt_priority)
+        self._own_priority = max(int(rt_priority) - 1, 1) if rt_priority else None
 
     def __call__(self, procs) -> None:
+        self._run(procs)
+
+    def _run(self, procs) -> None:
         from . import launcher as L
 
         self.t_start_ns = time.time_ns()
@@ -286,7 +307,7 @@ class FaultInjector:
         domain = int(procs.env["ROS_DOMAIN_ID"])
         # its middleware threads inherit the creating thread's policy: with SCHED_FIFO beside
         # the realtime nodes it discovers them in ms instead of seconds (normal priority)
-        watcher = _rt_call(lambda: _Watcher(domain), self.rt_priority)
+        watcher = _in_thread(lambda: _Watcher(domain), self._own_priority)
         try:
             for f in self.faults:
                 wait = f.at_s - (time.monotonic() - t0)
@@ -307,9 +328,11 @@ class FaultInjector:
         name = CASE_NODE[f.case]
         ev = FaultEvent(f.case, time.time_ns())
         if f.case == "garbage-commands":
-            ev.garbage_sent = _rt_call(lambda: watcher.send_garbage(f.down_s), self.rt_priority)
+            ev.garbage_sent = watcher.send_garbage(f.down_s)
             ev.garbage_subscribers = watcher.matched
             ev.t_end_ns = time.time_ns()
+            if ev.garbage_subscribers < 2:
+                ev.error = "the garbage publisher had not matched the plant within 5 s"
             return ev
         if name == "controller" and name not in procs.procs:
             name = "pid"
@@ -320,8 +343,8 @@ class FaultInjector:
         if f.case == "stop-controller-200ms":
             os.killpg(proc.pid, signal.SIGSTOP)
             time.sleep(f.down_s)
+            ev.t_end_ns = time.time_ns()  # before: once resumed, the nodes preempt this thread
             os.killpg(proc.pid, signal.SIGCONT)
-            ev.t_end_ns = time.time_ns()
             return ev
         os.killpg(proc.pid, signal.SIGKILL)
         proc.popen.wait(timeout=5.0)
@@ -335,18 +358,16 @@ class FaultInjector:
             return ev
         time.sleep(f.down_s)
         t_restart = time.monotonic()
-        new = procs.start(name, proc.argv)  # same command line and parameter file
         ev.t_end_ns = time.time_ns()
-        ready = False
-        deadline = t_restart + self.ready_timeout_s
-        while not ready and time.monotonic() < deadline:
-            if self.rt_priority:
-                # from its first instruction on: at normal priority a starting process gets
-                # little CPU beside the realtime nodes (its threads inherit the policy)
-                L.set_realtime_priority(_One(name, new), int(self.rt_priority))
-            ready = watcher.wait_status(name, t_restart, 0.05)
-        if ready:
+        # same command line and parameter file, from the launcher's thread (a node started from
+        # a thread that ends gets its PR_SET_PDEATHSIG signal then), at normal priority: its
+        # start-up (imports, MPC build) at a realtime priority would use up the kernel's
+        # realtime budget and throttle the plant
+        new = procs.start(name, proc.argv)
+        if watcher.wait_status(name, t_restart, self.ready_timeout_s):
             ev.t_ready_ns = time.time_ns()
+            if self.restart_rt and self.rt_priority:
+                L.set_realtime_priority(_One(name, new), int(self.rt_priority))
         else:
             ev.error = f"the restarted {name} did not report within {self.ready_timeout_s:g} s"
         return ev
@@ -363,14 +384,15 @@ def _diag_between(run, t0_ns: int, t1_ns: int) -> list[tuple[int, str, dict]]:
 
 
 def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: float = 1e-3,
-                 settle_ticks: int = 50) -> list[dict]:
+                 on_time_window_s: float = 0.2) -> list[dict]:
     """Figures of each fault from the recording (``applied_command``, ``/diagnostics``).
 
     Per event, over the window from the fault to the next fault (or the run's end):
     ``zero_torque_periods`` (applied torque exactly 0), ``watchdog_periods`` (command age beyond
     ``watchdog_s``), ``max_command_age_s``, ``first_watchdog_after_fault_s``,
     ``recovery_s`` (from the end of the fault: restart, SIGCONT, end of garbage, to the first
-    tick from which the command age stays <= 2 periods for ``settle_ticks`` ticks),
+    tick whose command age is <= 2 periods again), ``on_time_fraction_after`` (ticks with
+    age <= 2 periods in ``on_time_window_s`` from then), ``dtau_at_resumption_nm``,
     ``max_dtau_after_recovery_nm`` (largest torque step per period from the tick before the
     first fresh command after the fault to the window's end), and from /diagnostics the
     levels and messages per node plus the plant's counters at the end of the window.
@@ -405,25 +427,26 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
                 rep["first_zero_after_stale_periods"] = int(z[0] - first[0])
         t_end = ev.t_end_ns or ev.t_fault_ns
         rep["recovery_s"] = None
-        after = np.flatnonzero(s >= t_end)
-        good = (a <= 2 * dt_s + 1e-12)
-        for k in after:
-            if k + settle_ticks <= good.size and good[k:k + settle_ticks].all():
-                rep["recovery_s"] = float((s[k] - t_end) * 1e-9)
-                # the torque step from the last tick before the first fresh command on
-                k0 = int(np.flatnonzero(good[after[0]:])[0] + after[0]) if good[
-                    after[0]:].any() else k
-                seg = u[max(k0 - 1, 0):]
-                rep["max_dtau_after_recovery_nm"] = (float(np.max(np.abs(np.diff(seg))))
-                                                     if seg.size > 1 else 0.0)
-                break
+        good = (a <= 2 * dt_s + 1e-12) & (s >= t_end)
+        if good.any():
+            k0 = int(np.flatnonzero(good)[0])  # the first command on time after the fault
+            rep["recovery_s"] = float((s[k0] - t_end) * 1e-9)
+            nxt = s[k0:] < s[k0] + int(on_time_window_s * 1e9)
+            rep["on_time_fraction_after"] = float(np.mean(a[k0:][nxt] <= 2 * dt_s + 1e-12))
+            # the applied torque's steps, from the tick before the first fresh command on
+            seg = u[max(k0 - 1, 0):]
+            rep["max_dtau_after_recovery_nm"] = (float(np.max(np.abs(np.diff(seg))))
+                                                 if seg.size > 1 else 0.0)
+            rep["dtau_at_resumption_nm"] = float(abs(u[k0] - u[k0 - 1])) if k0 else 0.0
         if ev.garbage_sent:
             rep["garbage_sent"] = ev.garbage_sent
             rep["garbage_subscribers"] = ev.garbage_subscribers
         if ev.cpu_fraction:
             rep["cpu_fraction"] = dict(ev.cpu_fraction)
-        diag = _diag_between(run, ev.t_fault_ns, t1) or [
-            (t, n, s_) for t, n, s_ in injector.diagnostics if ev.t_fault_ns <= t <= t1]
+        # the last fault's window takes the plant's final status too (sent after its last tick)
+        t1_diag = t1 if i + 1 < len(evs) else t1 + 2_000_000_000
+        diag = _diag_between(run, ev.t_fault_ns, t1_diag) or [
+            (t, n, s_) for t, n, s_ in injector.diagnostics if ev.t_fault_ns <= t <= t1_diag]
         levels: dict[str, dict] = {}
         for _t, n, sts in diag:
             d = levels.setdefault(n, {"max_level": 0, "messages": []})
@@ -449,7 +472,8 @@ def format_report(reports: list[dict]) -> str:
         lines.append(f"fault {r['case']} at {r['t_fault_s']:.3f} s"
                      + (f" (error: {r['error']})" if r.get("error") else "") + ":")
         for k in ("periods", "zero_torque_periods", "watchdog_periods", "max_command_age_s",
-                  "first_watchdog_after_fault_s", "recovery_s", "max_dtau_after_recovery_nm",
+                  "first_watchdog_after_fault_s", "recovery_s", "on_time_fraction_after",
+                  "dtau_at_resumption_nm", "max_dtau_after_recovery_nm",
                   "garbage_sent", "garbage_subscribers"):
             if r.get(k) is not None:
                 v = r[k]
