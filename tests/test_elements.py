@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 from numpy.polynomial import Polynomial as Poly
+from textbook import textbook_mass, textbook_stiffness
 
 from flexmpc_ros.model.elements import (
     E_ROT,
@@ -42,29 +43,6 @@ RHO = 0.272
 EA, EJ = 210e9 * 36e-6, 210e9 * 1.1102e-10
 
 
-def textbook_mass(L, m):
-    """Consistent mass of the planar frame element (e.g. Przemieniecki, Cook et al.)."""
-    return m * L / 420.0 * np.array([
-        [140, 0, 0, 70, 0, 0],
-        [0, 156, 22 * L, 0, 54, -13 * L],
-        [0, 22 * L, 4 * L * L, 0, 13 * L, -3 * L * L],
-        [70, 0, 0, 140, 0, 0],
-        [0, 54, 13 * L, 0, 156, -22 * L],
-        [0, -13 * L, -3 * L * L, 0, -22 * L, 4 * L * L],
-    ])
-
-
-def textbook_stiffness(L, EA, EJ):
-    """Frame element stiffness (axial EA/L, Euler-Bernoulli bending EJ/L^3)."""
-    a, b = EA / L, EJ / L**3
-    return np.array([
-        [a, 0, 0, -a, 0, 0],
-        [0, 12 * b, 6 * L * b, 0, -12 * b, 6 * L * b],
-        [0, 6 * L * b, 4 * L * L * b, 0, -6 * L * b, 2 * L * L * b],
-        [-a, 0, 0, a, 0, 0],
-        [0, -12 * b, -6 * L * b, 0, 12 * b, -6 * L * b],
-        [0, 6 * L * b, 2 * L * L * b, 0, -6 * L * b, 4 * L * L * b],
-    ])
 
 
 def hand_gyro(L, m):

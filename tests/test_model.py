@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 from scipy.integrate import solve_ivp
+from textbook import textbook_mass, textbook_stiffness
 
 from flexmpc_ros.model.erls import ErlsModel
 from flexmpc_ros.model.kinematics import link_angles
@@ -71,27 +72,6 @@ def e_perp(a):
 
 
 # ---------------------------------------------------------------- conventional FE model
-def textbook_mass(L, m):
-    return m * L / 420.0 * np.array([
-        [140, 0, 0, 70, 0, 0],
-        [0, 156, 22 * L, 0, 54, -13 * L],
-        [0, 22 * L, 4 * L * L, 0, 13 * L, -3 * L * L],
-        [70, 0, 0, 140, 0, 0],
-        [0, 54, 13 * L, 0, 156, -22 * L],
-        [0, -13 * L, -3 * L * L, 0, -22 * L, 4 * L * L],
-    ])
-
-
-def textbook_stiffness(L, EA, EJ):
-    a, b = EA / L, EJ / L**3
-    return np.array([
-        [a, 0, 0, -a, 0, 0],
-        [0, 12 * b, 6 * L * b, 0, -12 * b, 6 * L * b],
-        [0, 6 * L * b, 4 * L * L * b, 0, -6 * L * b, 2 * L * L * b],
-        [-a, 0, 0, a, 0, 0],
-        [0, -12 * b, -6 * L * b, 0, 12 * b, -6 * L * b],
-        [0, 6 * L * b, 2 * L * L * b, 0, -6 * L * b, 4 * L * L * b],
-    ])
 
 
 def local_to_global(th):
