@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import sys
 
-from .inspect import jsonable, load_run, metrics_or_error
+from .inspect import add_zoom_argument, jsonable, load_run, metrics_or_error
 
 HELP = "the metrics of several recordings side by side (paper's Table 2) and an overlay plot"
 
@@ -23,13 +23,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     parser.add_argument("--plot", metavar="FILE.png", help="overlay of q, u10 and torque")
     parser.add_argument("--labels", nargs="+", metavar="LABEL", help="one row label per file")
-    parser.add_argument(
-        "--zoom-mm",
-        type=float,
-        default=0.1,
-        metavar="MM",
-        help="half-range of the zoomed u10 panel of --plot [mm]; 0 for none (default 0.1)",
-    )
+    add_zoom_argument(parser)
     parser.add_argument(
         "--no-paper", action="store_true", help="do not add the paper's rows to the table"
     )

@@ -13,10 +13,8 @@ import sys
 HELP = "metrics and a summary (topics, counts, duration, deadline figures) of one recording"
 
 
-def add_arguments(parser) -> None:
-    parser.add_argument("file", metavar="FILE.mcap", help="recording to inspect")
-    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    parser.add_argument("--plot", metavar="FILE.png", help="write q, u10 and torque against time")
+def add_zoom_argument(parser) -> None:
+    """``--zoom-mm``, shared with ``flexmpc compare``."""
     parser.add_argument(
         "--zoom-mm",
         type=float,
@@ -24,6 +22,13 @@ def add_arguments(parser) -> None:
         metavar="MM",
         help="half-range of the zoomed u10 panel of --plot [mm]; 0 for none (default 0.1)",
     )
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("file", metavar="FILE.mcap", help="recording to inspect")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    parser.add_argument("--plot", metavar="FILE.png", help="write q, u10 and torque against time")
+    add_zoom_argument(parser)
 
 
 def jsonable(obj):

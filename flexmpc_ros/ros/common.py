@@ -113,6 +113,9 @@ def qos_from_dict(d: Mapping) -> QoSProfile:
 #: reliable subscriber that stalls (the recorder, on a loaded machine) gets every message
 #: resent instead of losing what a depth of 10 (10 ms) would have overwritten. Subscribers of
 #: the control path keep the table's depth (they only want the newest).
+#: Operating modes of the graph: lockstep (simulated time) and realtime (1 kHz wall clock).
+MODES = ("lockstep", "realtime")
+
 PUBLISHER_DEPTH = 1000
 
 

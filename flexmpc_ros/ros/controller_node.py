@@ -45,6 +45,7 @@ from . import common
 from .codec import CdrError, JointStateCodec
 from .common import (
     ERROR,
+    MODES,
     OK,
     WARN,
     Diagnostics,
@@ -61,7 +62,6 @@ from .common import (
 )
 from .params import ConfigParameters, ScenarioParameters
 
-MODES = ("lockstep", "realtime")
 SAFE_COMMANDS = ("zero", "hold")
 
 

@@ -53,10 +53,10 @@ from typing import Any
 
 from ..recording import topics as T
 from . import params as P
+from .common import MODES
 
 NODES = ("plant", "observer", "controller", "pid", "recorder")
 MODULES = {n: f"flexmpc_ros.ros.{n}_node" for n in NODES}
-MODES = ("lockstep", "realtime")
 
 
 class LaunchError(RuntimeError):

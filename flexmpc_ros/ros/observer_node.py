@@ -40,6 +40,7 @@ from ..recording import topics as T
 from . import common
 from .codec import CdrError, JointStateCodec
 from .common import (
+    MODES,
     OK,
     WARN,
     Diagnostics,
@@ -53,8 +54,6 @@ from .common import (
     wall_ns,
 )
 from .params import ConfigParameters, ScenarioParameters
-
-MODES = ("lockstep", "realtime")
 
 
 @dataclass(frozen=True)

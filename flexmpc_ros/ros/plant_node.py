@@ -70,6 +70,7 @@ from . import common
 from .codec import CDR_LE, CdrError, JointStateCodec, split_stamp
 from .common import (
     ERROR,
+    MODES,
     OK,
     WARN,
     Diagnostics,
@@ -84,7 +85,6 @@ from .common import (
 )
 from .params import ConfigParameters, ScenarioParameters
 
-MODES = ("lockstep", "realtime")
 START_MODES = ("auto", "trigger")
 MISSING_POLICIES = ("zero", "hold")
 #: Exit status after the emulated mechanism left its valid range (dead point): the run ended
