@@ -101,13 +101,16 @@ def _window(run, t0_ns, t1_ns):
 def _assert_zero_from_trip(run, ev):
     """From the fault to its end (restart): every tick whose command is older than the
     watchdog time applies zero torque, from the first such tick on all are, and the first
-    came within the watchdog's periods (the plant's ages count its own ticks)."""
+    came within the watchdog's periods (the plant's ages count its own ticks) - unless the
+    watchdog was already holding zero torque when the fault came (a late controller under
+    load), which the window's first tick shows."""
     _st, tau, age = _window(run, ev.t_fault_ns, ev.t_end_ns)
     stale = ~(age <= WATCHDOG_S + 1e-12)
     assert stale.sum() >= TOL["min_stale_ticks"], (stale.sum(), stale.size)
     first = int(np.flatnonzero(stale)[0])
     assert np.all(stale[first:]) and np.all(tau[first:] == 0.0), (stale.sum(), stale.size)
-    assert age[first] <= WATCHDOG_S + TOL["watchdog_slack_periods"] * DT_S + 1e-12, age[first]
+    assert first == 0 or age[first] <= WATCHDOG_S + TOL["watchdog_slack_periods"] * DT_S + 1e-12, (
+        first, age[first])
     return int(stale.sum())
 
 
@@ -201,9 +204,24 @@ def test_killed_observer_stale_estimates_zero_torque(faulted):
                and T.STATE_ESTIMATE in s["message"] for s in ctrl), ctrl
 
 
-# The restarted observer's take-over is not asserted: on this host a restarted observer process
-# intermittently receives no /flexmpc/measurement for seconds (about 3 runs in 12); a
-# non-strict xfail could never fail, so the case is reported in the issue note instead.
+def test_restarted_observer_estimates_again_and_control_resumes(faulted):
+    """The restarted observer (a new process, from the initial state) gets measurements again
+    (the package's Fast DDS profile: before it, 1 restart in 3 was not back within 3.7 s), its
+    estimates reach the controller, and the applied torque moves within the rate limit."""
+    inj, run, rep = faulted
+    ev, r = _events(inj)["kill-observer"], rep["kill-observer"]
+    assert r["recovery_s"] is not None and r["recovery_s"] < TOL["restart_recovery_max_s"], r
+    assert r["dtau_at_resumption_nm"] <= TOL["resume_moves"] * DTAU_MAX_NM, r
+    back_ns = ev.t_end_ns + int(r["recovery_s"] * 1e9)
+    est = run.joint(T.STATE_ESTIMATE)
+    after = est.stamp_ns > back_ns
+    assert after.any() and np.all(np.isfinite(est.position[after])), after.sum()
+    nxt = _events(inj)["kill-plant"].t_fault_ns
+    _st, tau2, age2 = _window(run, back_ns, nxt)
+    assert np.mean(age2 <= 2 * DT_S + 1e-12) >= TOL["on_time_after_min"]
+    assert np.all(_rate_per_command(tau2, age2) <= DTAU_MAX_NM + TOL["dtau_slack_nm"])
+    obs = _statuses(run, "observer", ev.t_ready_ns, nxt, inj)
+    assert obs and max(int(s["values"]["estimates"]) for s in obs) > 0, obs
 
 
 def test_killed_plant_stale_inputs_reported_without_busy_loops(faulted):

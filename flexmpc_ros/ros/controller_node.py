@@ -72,10 +72,12 @@ class ControllerNodeConfig:
     mode: str = field(default="lockstep", metadata={
         "doc": "lockstep (answer every input, waiting for the reference) or realtime",
         "unit": ""})
-    stale_after_s: float = field(default=0.01, metadata={
+    stale_after_s: float = field(default=0.005, metadata={
         "doc": "realtime: an input older than this (stamp vs wall clock) gets the safe "
-        "command; no input for this long is reported stale", "unit": "s", "min": 1e-4,
-        "max": 60.0})
+        "command, and after a gap in the inputs this long the next plan starts from zero "
+        "torque; keep it at most the plant's watchdog time (default 5 ms), beyond which the "
+        "plant applies zero torque and would drop the answer anyway", "unit": "s",
+        "min": 1e-4, "max": 60.0})
     safe_command: str = field(default="zero", metadata={
         "doc": "command sent for a stale or invalid input: zero (torque) or hold (the last "
         "command)", "unit": ""})

@@ -164,12 +164,26 @@ def _nodes_visible(domain_id: int, probe_s: float) -> bool:
 _ENV_LOCK = threading.Lock()
 
 
+#: Fast DDS participant defaults shipped with the package (faster announcements, 4 s lease)
+FASTDDS_PROFILE = Path(__file__).with_name("fastdds_profile.xml")
+_PROFILE_KEYS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+
+
+def _profile_env(env) -> None:
+    """Name the package's Fast DDS profile in ``env`` unless the user named one of their own."""
+    if not any(env.get(k) for k in _PROFILE_KEYS):
+        env[_PROFILE_KEYS[0]] = str(FASTDDS_PROFILE)
+
+
 @contextlib.contextmanager
 def _discovery_env(discovery: str):
     """rcl reads the discovery range from the environment at init: set it for this process
-    (under a lock, so that runs started from several threads do not undo each other's)."""
+    (under a lock, so that runs started from several threads do not undo each other's).
+    Fast DDS reads its profile file once per process, at the first participant: the package's
+    profile stays named for the rest of this process."""
     key = "ROS_AUTOMATIC_DISCOVERY_RANGE"
     with _ENV_LOCK:
+        _profile_env(os.environ)
         old = os.environ.get(key)
         if discovery == "localhost":
             os.environ[key] = "LOCALHOST"
@@ -192,6 +206,7 @@ def child_env(domain_id: int, discovery: str = "localhost") -> dict[str, str]:
         env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     elif discovery == "subnet":
         env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+    _profile_env(env)
     env["PYTHONUNBUFFERED"] = "1"
     env.setdefault("RCUTILS_COLORIZED_OUTPUT", "0")
     return env
