@@ -75,7 +75,7 @@ def faulted(tmp_path_factory):
     restarted, then the plant killed (the run then ends with the plant's status -9)."""
     # a restarted observer starts from the initial state: with the default 0.5 rad step its
     # estimate is far off and the MPC's full torque once drove the mechanism to a dead point
-    return _faulted_run(tmp_path_factory.mktemp("faults_live"), FAULTS, 10.0, 0,
+    return _faulted_run(tmp_path_factory.mktemp("faults_live"), FAULTS, 10.0, 20,
                         "plant exited with status -9", step_rad=0.1)
 
 

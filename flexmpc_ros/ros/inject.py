@@ -11,6 +11,15 @@ the launcher's run loop meanwhile (so a killed node is replaced before the launc
 - ``stop-controller-200ms``: SIGSTOP to the controller, SIGCONT 200 ms later;
 - ``garbage-commands``: for ``down_s``, invalid commands on ``/flexmpc/torque_command`` at
   1 kHz (non-finite, wrong size, wrong joint name, malformed CDR), beside the controller's;
+- ``garbage-measurements``: the same on ``/flexmpc/measurement`` beside the plant's (wrong
+  size, wrong names, malformed CDR, and a NaN measurement stamped 1 s in the past);
+- ``garbage-references``: for ``down_s``, invalid references on ``/flexmpc/reference`` at
+  100 Hz (NaN, infinite, wrong name, two positions);
+- ``sensor-nan``: the plant's ``sensor_fault`` parameter set to ``nan_both`` for ``down_s``
+  (its measurements read NaN: a sensor dropout), through its parameter service;
+- ``solver-trouble``: the controller's ``mpc.max_iter`` set to 1 and ``mpc.warm_start`` to
+  false for ``down_s`` (every QP stops unsolved: "maximum iterations reached"), then back
+  (the iteration limit alone would not do: at rest the warm start is optimal already);
 - ``kill-plant`` (programmatic only: the run then fails): SIGKILL to the plant, then the CPU
   use of the observer and controller over ``cpu_window_s`` is measured from
   ``/proc/<pid>/stat`` and their ``/diagnostics`` statuses are kept.
@@ -34,11 +43,32 @@ import numpy as np
 from ..recording import topics as T
 
 #: cases of ``flexmpc run --inject``
-CLI_CASES = ("kill-controller", "kill-observer", "stop-controller-200ms", "garbage-commands")
+CLI_CASES = ("kill-controller", "kill-observer", "stop-controller-200ms", "garbage-commands",
+             "garbage-measurements", "garbage-references", "sensor-nan", "solver-trouble")
 CASES = CLI_CASES + ("kill-plant",)
 CASE_NODE = {"kill-controller": "controller", "kill-observer": "observer",
              "stop-controller-200ms": "controller", "garbage-commands": None,
-             "kill-plant": "plant"}
+             "garbage-measurements": None, "garbage-references": None,
+             "sensor-nan": "plant", "solver-trouble": "controller", "kill-plant": "plant"}
+#: the garbage cases: topic, and the subscriptions the garbage publisher must have matched
+GARBAGE_TOPICS = {"garbage-commands": T.TORQUE_COMMAND, "garbage-measurements": T.MEASUREMENT,
+                  "garbage-references": T.REFERENCE}
+#: the parameter cases: node, {parameter: value during the fault}
+PARAMETER_FAULTS = {"sensor-nan": ("plant", {"sensor_fault": "nan_both"}),
+                    "solver-trouble": ("controller", {"mpc.max_iter": 1,
+                                                      "mpc.warm_start": False})}
+#: ``--inject`` durations other than 0.5 s
+DEFAULT_DOWN_S = {"stop-controller-200ms": 0.2, "sensor-nan": 0.2, "solver-trouble": 0.3}
+#: counters (node, /diagnostics key) whose change over a fault's window its report gives
+CASE_COUNTERS = {
+    "garbage-commands": (),
+    "garbage-measurements": (("observer", "refused_measurements"),
+                             ("observer", "dropped_out_of_order"), ("pid", "invalid_inputs")),
+    "garbage-references": (("controller", "refused_references"), ("pid", "refused_references")),
+    "sensor-nan": (("plant", "sensor_fault_measurements"), ("observer", "invalid_measurements"),
+                   ("pid", "held_outputs")),
+    "solver-trouble": (("controller", "fallbacks"),),
+}
 OK, WARN, ERROR = 0, 1, 2
 
 
@@ -94,8 +124,7 @@ def parse_inject(text: str, duration_s: float | None = None) -> Fault:
         t = 0.25 * duration_s if duration_s else 1.0
     if duration_s is not None and not (0.0 <= t < duration_s):
         raise ValueError(f"--inject time must be in [0, {duration_s:g}) s (the run), got {t:g}")
-    down = 0.2 if case == "stop-controller-200ms" else 0.5
-    return Fault(case, t, down)
+    return Fault(case, t, DEFAULT_DOWN_S.get(case, 0.5))
 
 
 # ---------------------------------------------------------------------- CPU
@@ -143,8 +172,13 @@ class _Watcher:
         self.log: list[tuple[int, str, dict]] = []  # (wall ns, node, status)
         self.node.create_subscription(DiagnosticArray, T.DIAGNOSTICS, self._on_diag,
                                       qos(T.DIAGNOSTICS, depth=100))
-        self.pub_cmd = self.node.create_publisher(JointState, T.TORQUE_COMMAND,
-                                                  pub_qos(T.TORQUE_COMMAND))
+        self.pubs = {t: self.node.create_publisher(JointState, t, pub_qos(t))
+                     for t in (T.TORQUE_COMMAND, T.MEASUREMENT)}
+        # the reference is transient local: so is this publisher (keep last 1)
+        self.pubs[T.REFERENCE] = self.node.create_publisher(JointState, T.REFERENCE,
+                                                            qos(T.REFERENCE))
+        self.pub_cmd = self.pubs[T.TORQUE_COMMAND]
+        self.params: dict[str, object] = {}
         self._stop = False
         self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
@@ -182,31 +216,87 @@ class _Watcher:
                     return int(st["values"][key])
         return 0
 
-    def send_garbage(self, duration_s: float) -> int:
+    @staticmethod
+    def _garbage(topic: str, stamp: int) -> tuple[bytes, ...]:
+        """Invalid messages for ``topic``, stamped ``stamp`` (one of each kind)."""
         from .codec import JointStateCodec
 
+        malformed = b"\x00\x01\x00\x00\x01"
+        if topic == T.MEASUREMENT:
+            good = JointStateCodec(T.MEASUREMENT_NAMES)
+            return (good.encode(stamp, []),                                     # wrong size
+                    JointStateCodec(("crank", "elbow")).encode(stamp, [0.1, 0.0]),  # names
+                    good.encode(stamp - 1_000_000_000, [math.nan, math.nan]),   # 1 s old
+                    malformed)
         good = JointStateCodec(T.COMMAND_NAMES)
         bad_name = JointStateCodec(("elbow",))
+        if topic == T.REFERENCE:
+            return (good.encode(stamp, [math.nan]), good.encode(stamp, [math.inf]),
+                    bad_name.encode(stamp, [0.2]),
+                    JointStateCodec(("crank", "elbow")).encode(stamp, [0.2, 0.2]))
+        return (good.encode(stamp, None, None, [math.nan]), good.encode(stamp, None, None, []),
+                bad_name.encode(stamp, None, None, [1.0]), malformed)
+
+    def send_garbage(self, duration_s: float, topic: str = T.TORQUE_COMMAND) -> int:
+        """Invalid messages on ``topic`` for ``duration_s`` (commands and measurements every
+        1 ms, references every 10 ms), once the subscribers are matched; the count sent."""
+        pub = self.pubs[topic]
         n = 0
         key = f"matched sub {T.TORQUE_COMMAND}"
         deadline = time.monotonic() + 5.0
         while time.monotonic() < deadline:
-            # the plant must have matched it: its status counts the controller's and this one
-            if self.plant_matched(key) >= 2 and self.pub_cmd.get_subscription_count() >= 2:
+            # the node and the recorder; commands: the plant's status counts this one too
+            if pub.get_subscription_count() >= 2 and (
+                    topic != T.TORQUE_COMMAND or self.plant_matched(key) >= 2):
                 break
             time.sleep(0.01)
-        self.matched = self.pub_cmd.get_subscription_count()
+        self.matched = pub.get_subscription_count()
+        period = 0.01 if topic == T.REFERENCE else 0.001
         t_end = time.monotonic() + duration_s
         while time.monotonic() < t_end:
-            stamp = time.time_ns()
-            for data in (good.encode(stamp, None, None, [math.nan]),
-                         good.encode(stamp, None, None, []),
-                         bad_name.encode(stamp, None, None, [1.0]),
-                         b"\x00\x01\x00\x00\x01"):
-                self.pub_cmd.publish(data)
+            for data in self._garbage(topic, time.time_ns()):
+                pub.publish(data)
                 n += 1
-            time.sleep(0.001)
+            time.sleep(period)
         return n
+
+    def _param_client(self, node: str):
+        from rclpy.parameter_client import AsyncParameterClient
+
+        if node not in self.params:
+            self.params[node] = AsyncParameterClient(self.node, node)
+        return self.params[node]
+
+    def _wait(self, future, timeout_s: float):
+        deadline = time.monotonic() + timeout_s
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise TimeoutError("no answer")
+            time.sleep(0.002)
+        return future.result()
+
+    def get_parameters(self, node: str, names, timeout_s: float = 5.0) -> dict:
+        """``node``'s parameters ``names`` (through its parameter service)."""
+        from rclpy.parameter import parameter_value_to_python
+
+        names = list(names)
+        client = self._param_client(node)
+        if not client.wait_for_services(timeout_sec=timeout_s):
+            raise TimeoutError(f"{node}'s parameter services are not available")
+        res = self._wait(client.get_parameters(names), timeout_s)
+        return {n: parameter_value_to_python(v) for n, v in zip(names, res.values, strict=True)}
+
+    def set_parameters(self, node: str, values: dict, timeout_s: float = 5.0) -> str | None:
+        """Set ``node``'s parameters at once; None if taken, else the node's reason."""
+        from rclpy.parameter import Parameter
+
+        client = self._param_client(node)
+        if not client.wait_for_services(timeout_sec=timeout_s):
+            raise TimeoutError(f"{node}'s parameter services are not available")
+        res = self._wait(client.set_parameters_atomically(
+            [Parameter(n, value=v) for n, v in values.items()]), timeout_s)
+        r = res.result
+        return None if r.successful else (r.reason or "refused")
 
     def close(self) -> None:
         self._stop = True
@@ -327,12 +417,31 @@ class FaultInjector:
     def _one(self, f: Fault, procs, watcher: _Watcher, L) -> FaultEvent:
         name = CASE_NODE[f.case]
         ev = FaultEvent(f.case, time.time_ns())
-        if f.case == "garbage-commands":
-            ev.garbage_sent = watcher.send_garbage(f.down_s)
+        if f.case in GARBAGE_TOPICS:
+            topic = GARBAGE_TOPICS[f.case]
+            ev.garbage_sent = watcher.send_garbage(f.down_s, topic)
             ev.garbage_subscribers = watcher.matched
             ev.t_end_ns = time.time_ns()
             if ev.garbage_subscribers < 2:
-                ev.error = "the garbage publisher had not matched the plant within 5 s"
+                ev.error = f"the garbage publisher had not matched {topic}'s readers within 5 s"
+            return ev
+        if f.case in PARAMETER_FAULTS:
+            node, values = PARAMETER_FAULTS[f.case]
+            if node not in procs.procs:
+                ev.error = f"no {node} in this graph"
+                return ev
+            try:
+                old = watcher.get_parameters(node, values)
+                ev.t_fault_ns = time.time_ns()
+                ev.error = watcher.set_parameters(node, values)
+                time.sleep(f.down_s)
+                ev.t_end_ns = time.time_ns()
+                back = watcher.set_parameters(node, old)
+            except TimeoutError as exc:
+                ev.error = f"{node} {sorted(values)}: {exc}"
+                return ev
+            if back is not None:
+                ev.error = f"restoring {node} {old}: {back}"
             return ev
         if name == "controller" and name not in procs.procs:
             name = "pid"
@@ -454,6 +563,28 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
             if sts["level"] > OK and sts["message"] not in d["messages"]:
                 d["messages"].append(sts["message"])
         rep["diagnostics"] = levels
+        before = _diag_between(run, 0, ev.t_fault_ns) or [
+            (t, n, s_) for t, n, s_ in injector.diagnostics if t <= ev.t_fault_ns]
+        counts = {}
+        for node, key in CASE_COUNTERS.get(ev.case, ()):
+            v1 = [float(s_["values"][key]) for _t, n, s_ in diag
+                  if n == node and key in s_["values"]]
+            if not v1:
+                continue
+            v0 = [float(s_["values"][key]) for _t, n, s_ in before
+                  if n == node and key in s_["values"]]
+            counts[f"{node} {key}"] = int(max(v1) - (v0[-1] if v0 else 0.0))
+        if ev.case == "solver-trouble":
+            cf = [float(s_["values"]["consecutive_failures"]) for _t, n, s_ in diag
+                  if n == "controller" and "consecutive_failures" in s_["values"]]
+            counts["controller max consecutive_failures"] = int(max(cf)) if cf else 0
+        if counts:
+            rep["node_counts"] = counts
+        est = run.joint(T.STATE_ESTIMATE) if T.STATE_ESTIMATE in run.topics else None
+        if est is not None and len(est):
+            we = (est.stamp_ns >= ev.t_fault_ns) & (est.stamp_ns < t1)
+            rep["estimates"] = int(we.sum())
+            rep["estimates_finite"] = bool(np.all(np.isfinite(est.position[we])))
         plant_last = [s_["values"] for _t, n, s_ in diag if n == "plant"]
         if plant_last:
             v = plant_last[-1]
@@ -484,6 +615,10 @@ def format_report(reports: list[dict]) -> str:
             lines.append(f"  cpu {k}: {100 * v:.1f} % of a core")
         for k, v in r.get("plant_counts", {}).items():
             lines.append(f"  plant {k}: {v}")
+        for k, v in r.get("node_counts", {}).items():
+            lines.append(f"  {k}: +{v}" if "max" not in k else f"  {k}: {v}")
+        if "estimates" in r:
+            lines.append(f"  estimates: {r['estimates']} (all finite: {r['estimates_finite']})")
         names = ("OK", "WARN", "ERROR", "STALE")
         for n, d in r.get("diagnostics", {}).items():
             lvl = names[d["max_level"]] if d["max_level"] < 4 else str(d["max_level"])

@@ -18,8 +18,11 @@ measurement waits for it up to ``sync_timeout_s`` (then the newest command known
 sync miss counted). In ``realtime`` the plant applies a command from its next tick on, so
 ``input_delay_steps = 1`` matches it; nothing waits there.
 
-Bad input: a measurement with wrong names or sizes, or non-finite values, gives a predict-only
-step (counted, WARN); in ``realtime`` so does a measurement older than ``stale_after_s``
+Bad input: a message that does not decode, or has the wrong names or sizes, is refused
+(counted, WARN) and does not step the observer: it is no sample of the plant's sensors, and
+stepping on it would run the observer's clock ahead of the plant's (a stray publisher at the
+plant's rate would double it). A measurement with non-finite values (a sensor dropout) gives a
+predict-only step (counted, WARN); in ``realtime`` so does one older than ``stale_after_s``
 (its stamp against the wall clock). Measurements not newer than the last one are dropped
 (counted). The estimate never becomes non-finite (the observer guards its update).
 """
@@ -132,6 +135,7 @@ class ObserverNode(FlexNode):
         self.n_invalid = 0
         self.n_stale = 0
         self.n_dropped = 0
+        self.n_refused = 0                  # not decodable, wrong names or sizes: no step
         self.n_sync_wait = 0
         self.n_sync_miss = 0
         self.n_bad_commands = 0
@@ -169,21 +173,22 @@ class ObserverNode(FlexNode):
             self._process(stamp, y)
 
     def _on_measurement(self, data: bytes) -> None:
-        self.last_rx = time.monotonic()
         try:
             m = self.meas_codec.decode(data)
         except CdrError:
-            self.n_invalid += 1
+            self.n_refused += 1
             return  # no stamp to answer with
+        if m.names != T.MEASUREMENT_NAMES or m.position.shape[0] != 2:
+            self.n_refused += 1
+            return
+        self.last_rx = time.monotonic()
         stamp = m.stamp_ns
         last = self.pending[0] if self.pending is not None else (
             self.stamps[-1] if self.stamps else None)
         if last is not None and stamp <= last:
             self.n_dropped += 1
             return
-        y = None
-        if m.names == T.MEASUREMENT_NAMES and m.position.shape[0] == 2:
-            y = np.array(m.position, dtype=float)
+        y = np.array(m.position, dtype=float)
         if self.realtime and (wall_ns() - stamp) * 1e-9 > self.cfg.stale_after_s:
             self.n_stale += 1
             y = None
@@ -255,6 +260,7 @@ class ObserverNode(FlexNode):
             "invalid_measurements": self.n_invalid,
             "stale_measurements": self.n_stale,
             "dropped_out_of_order": self.n_dropped,
+            "refused_measurements": self.n_refused,
             "sync_waits": self.n_sync_wait,
             "sync_misses": self.n_sync_miss,
             "invalid_commands": self.n_bad_commands,
@@ -269,6 +275,7 @@ class ObserverNode(FlexNode):
                 self.cfg.stale_after_s, 0.5):
             return WARN, f"stale input: no measurement for {age:.2f} s", values
         now = {k: values[k] for k in ("invalid_measurements", "stale_measurements",
+                                      "refused_measurements", "dropped_out_of_order",
                                       "sync_misses", "invalid_commands")}
         news = {k: v - self._last_report.get(k, 0) for k, v in now.items()}
         self._last_report = now

@@ -87,6 +87,8 @@ from .params import ConfigParameters, ScenarioParameters
 
 START_MODES = ("auto", "trigger")
 MISSING_POLICIES = ("zero", "hold")
+#: emulated sensor faults: the published measurement's q, u10 or both read NaN
+SENSOR_FAULTS = ("none", "nan_q", "nan_u10", "nan_both")
 #: Exit status after the emulated mechanism left its valid range (dead point): the run ended
 #: early for physical reasons (as ``flexmpc simulate``, which then exits 1).
 EXIT_PLANT_FAULT = 3
@@ -138,6 +140,10 @@ class PlantNodeConfig:
     diagnostics_period_s: float = field(default=0.2, metadata={
         "doc": "period of the /diagnostics status (wall time)", "unit": "s", "min": 0.01,
         "max": 60.0})
+    sensor_fault: str = field(default="none", metadata={
+        "doc": "emulated sensor dropout, settable at run time for fault injection: none, "
+        "nan_q, nan_u10 or nan_both (those channels of /flexmpc/measurement read NaN)",
+        "unit": ""})
     integrator: str = field(default="auto", metadata={
         "doc": "accurate (predictor-corrector, the in-process default), fast (no corrector: "
         "half the CPU, q error ~4e-4 rad instead of ~3e-5) or auto (accurate in lockstep, fast "
@@ -148,6 +154,7 @@ class PlantNodeConfig:
         _choice("PlantNodeConfig.integrator", self.integrator, ("auto", "accurate", "fast"))
         _choice("PlantNodeConfig.start", self.start, START_MODES)
         _choice("PlantNodeConfig.on_missing_command", self.on_missing_command, MISSING_POLICIES)
+        _choice("PlantNodeConfig.sensor_fault", self.sensor_fault, SENSOR_FAULTS)
         _positive(self, ("command_timeout_s", "max_command_age_s", "diagnostics_period_s"))
         if not (math.isfinite(self.watchdog_s) and self.watchdog_s >= 0):
             raise ValueError(f"PlantNodeConfig.watchdog_s must be >= 0, got {self.watchdog_s!r}")
@@ -216,6 +223,7 @@ class PlantNode(FlexNode):
         self.wait_deadline = 0.0
         self.stamp_tick: OrderedDict[int, int] = OrderedDict()
         self.last_meas_stamp: int | None = None
+        self.n_sensor_fault = 0             # measurements published with the emulated fault
         self.last_meas_tick: int | None = None
         self.last_tau_applied = 0.0
         self.fault: str | None = None
@@ -353,6 +361,13 @@ class PlantNode(FlexNode):
     # ------------------------------------------------------------------ publishing
     def _publish_measurement(self, stamp_ns: int, tick: int) -> None:
         y = self.plant.measure()
+        fault = self.cfg.sensor_fault
+        if fault != "none":
+            self.n_sensor_fault += 1
+            if fault in ("nan_q", "nan_both"):
+                y[0] = math.nan
+            if fault in ("nan_u10", "nan_both"):
+                y[1] = math.nan
         self.pub_meas.publish(self.meas_codec.encode(stamp_ns, y))
         self.stamp_tick[stamp_ns] = tick
         if len(self.stamp_tick) > 4096:
@@ -544,6 +559,8 @@ class PlantNode(FlexNode):
             "latency_median_us": lat["median"],
             "latency_p99_us": lat["p99"],
             "latency_max_us": lat["max"],
+            "sensor_fault": self.cfg.sensor_fault,
+            "sensor_fault_measurements": self.n_sensor_fault,
         }
         values.update({f"refused_{r}": n for r, n in self.counts.items()})
         if self.fault:
@@ -554,6 +571,8 @@ class PlantNode(FlexNode):
             return ERROR, (f"watchdog: no valid command for more than "
                            f"{self.watchdog_s * 1e3:g} ms, applying "
                            f"{self.cfg.on_missing_command} torque"), values
+        if self.cfg.sensor_fault != "none":
+            return WARN, f"emulated sensor fault {self.cfg.sensor_fault}", values
         now = {k: values[k] for k in ("missed_commands", "late_commands")}
         now["refused"] = sum(self.counts.values())
         news = {k: v - self._last_report.get(k, 0) for k, v in now.items()}
