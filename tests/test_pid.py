@@ -183,3 +183,51 @@ def test_config_validation(kw):
 def test_config_rejects_wrong_type_controller():
     with pytest.raises(ValueError):
         PidController(config={"kp": 1.0})
+
+
+# ---------------------------------------------------------------------- delay robustness
+def _poles(cfg, delay):
+    from flexmpc_ros.control.pid import closed_loop_matrix
+    from flexmpc_ros.model.erls import ErlsModel
+
+    sysd = ErlsModel().linearize(0.0).discretize(1e-3)
+    return np.linalg.eigvals(closed_loop_matrix(sysd, cfg, delay))
+
+
+def test_closed_loop_matrix_matches_the_controller_in_a_linear_loop():
+    """The matrix's free response equals stepping PidController on the linear plant."""
+    from flexmpc_ros.control.pid import closed_loop_matrix
+    from flexmpc_ros.model.erls import ErlsModel
+
+    sysd = ErlsModel().linearize(0.0).discretize(1e-3)
+    cfg = PidConfig(kp=2.0, kd=0.1, tf_s=0.04, antiwindup="none", u_min_nm=-1e9, u_max_nm=1e9)
+    for delay in (0, 1, 2):
+        M = closed_loop_matrix(sysd, cfg, delay)
+        n = sysd.A.shape[0]
+        x0 = np.zeros(n)
+        x0[sysd.state_index("q")] = 0.01
+        pid = PidController(cfg)
+        x, pending = x0.copy(), [0.0] * delay
+        z = np.zeros(M.shape[0])
+        z[:n] = x0
+        z[n + 2] = -float(sysd.C[0] @ x0)          # s_prev: no derivative kick at the start
+        for _ in range(50):
+            y = float(sysd.C[0] @ x)
+            pending.append(pid.step(0.0, y, 1e-3))
+            x = sysd.A @ x + sysd.B[:, 0] * pending.pop(0)
+            z = M @ z
+        assert np.allclose(z[:n], x, rtol=1e-9, atol=1e-12), delay
+
+
+def test_default_pid_is_unstable_with_one_period_of_delay_the_realtime_tuning_is_not():
+    from flexmpc_ros.sim.closedloop import default_pid_config, realtime_pid_config
+
+    nominal, rt = default_pid_config(), realtime_pid_config()
+    assert np.max(np.abs(_poles(nominal, 0))) < 1.0
+    p1 = _poles(nominal, 1)
+    bad = p1[np.abs(p1) > 1.0]
+    assert bad.size == 2                                    # one pair, near the third mode
+    f = np.abs(np.angle(bad)) / (2 * np.pi * 1e-3)
+    assert np.all(np.abs(f - 134.0) < 5.0), f
+    for delay in (0, 1):
+        assert np.max(np.abs(_poles(rt, delay))) < 1.0, delay

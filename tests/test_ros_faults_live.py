@@ -50,9 +50,15 @@ def _by_case(reports):
     return {r["case"]: r for r in reports}
 
 
-def _faulted_run(d, faults, duration_s, rt_priority, ends_with, step_rad=0.5):
-    sc = Scenario(controller="mpc", duration_s=duration_s, step_rad=step_rad)
-    sc = replace(sc, mpc=replace(sc.mpc_config(), dtau_max_nm=DTAU_MAX_NM))
+BAD_INPUTS = [I.Fault("garbage-measurements", 1.0, 0.4), I.Fault("garbage-references", 1.8, 0.4),
+              I.Fault("sensor-nan", 2.6, 0.2), I.Fault("solver-trouble", 3.2, 0.3)]
+PID_INPUTS = [I.Fault("garbage-measurements", 1.0, 0.4), I.Fault("sensor-nan", 1.8, 0.2)]
+
+
+def _faulted_run(d, faults, duration_s, rt_priority, ends_with, step_rad=0.5, controller="mpc"):
+    sc = Scenario(controller=controller, duration_s=duration_s, step_rad=step_rad)
+    if controller == "mpc":
+        sc = replace(sc, mpc=replace(sc.mpc_config(), dtau_max_nm=DTAU_MAX_NM))
     inj = I.FaultInjector(faults, rt_priority=rt_priority, cpu_window_s=1.0)
     try:
         res = L.run_graph(sc, mode="realtime", bag=d / "run.mcap", on_started=inj,
@@ -84,6 +90,21 @@ def stalled(tmp_path_factory):
     """Realtime MPC run with SCHED_FIFO (as ``flexmpc run``): the controller stopped 200 ms,
     then garbage commands beside the controller's for 0.4 s."""
     return _faulted_run(tmp_path_factory.mktemp("stall_live"), STOP, 3.0, 20, "plant finished")
+
+
+@pytest.fixture(scope="module")
+def bad_inputs(tmp_path_factory):
+    """Realtime MPC run (SCHED_FIFO): garbage measurements and references beside the real
+    ones, a 0.2 s sensor dropout (NaN), then 0.3 s of QPs stopped at one iteration."""
+    return _faulted_run(tmp_path_factory.mktemp("bad_inputs"), BAD_INPUTS, 4.5, 20,
+                        "plant finished")
+
+
+@pytest.fixture(scope="module")
+def pid_inputs(tmp_path_factory):
+    """Realtime PID run (SCHED_FIFO): garbage measurements, then a 0.2 s sensor dropout."""
+    return _faulted_run(tmp_path_factory.mktemp("pid_inputs"), PID_INPUTS, 3.0, 20,
+                        "plant finished", controller="pid")
 
 
 def _events(inj):
@@ -136,11 +157,12 @@ def _statuses(run, name, t0_ns, t1_ns, inj=None):
     return out
 
 
-@pytest.mark.parametrize("which", ["faulted", "stalled"])
+@pytest.mark.parametrize("which", ["faulted", "stalled", "bad_inputs", "pid_inputs"])
 def test_every_fault_ran(which, request):
     inj, run, rep = request.getfixturevalue(which)
-    assert [e.case for e in inj.events] == [f.case for f in (
-        FAULTS if which == "faulted" else STOP)]
+    faults = {"faulted": FAULTS, "stalled": STOP, "bad_inputs": BAD_INPUTS,
+              "pid_inputs": PID_INPUTS}[which]
+    assert [e.case for e in inj.events] == [f.case for f in faults]
     assert all(e.error is None for e in inj.events), [e.error for e in inj.events]
     assert not run.truncated and run.diagnostics
 
@@ -287,3 +309,100 @@ def test_cli_inject_prints_the_figures(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "flexmpc_ros.cli", "run", "--inject",
                           "kill-controller"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--inject needs --mode realtime" in bad.stderr
+
+
+# ---------------------------------------------------------------------- bad inputs
+def _torque_ok(run, ev, max_zero=TOL["garbage_max_zero_periods"]):
+    """Over the fault: torques finite and within the limit, (almost) no zero torque."""
+    _st, tau, _age = _window(run, ev.t_fault_ns, ev.t_end_ns)
+    assert tau.size > 100 and np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= 5.0)
+    assert np.sum(tau == 0.0) <= max_zero, np.sum(tau == 0.0)
+
+
+def _estimates_finite(run):
+    est = run.joint(T.STATE_ESTIMATE)
+    assert len(est) > 1000 and np.all(np.isfinite(est.position)) and np.all(
+        np.isfinite(est.velocity))
+
+
+def test_garbage_measurements_are_refused_without_stepping_the_observer(bad_inputs):
+    inj, run, rep = bad_inputs
+    ev, r = _events(inj)["garbage-measurements"], rep["garbage-measurements"]
+    assert ev.garbage_sent >= 100 and ev.garbage_subscribers >= 2, ev
+    c = r["node_counts"]
+    # wrong size, wrong names, malformed: refused; the NaN one stamped 1 s back: too old
+    assert c["observer refused_measurements"] >= TOL["garbage_min_refused"], c
+    assert c["observer dropped_out_of_order"] >= TOL["garbage_min_refused"], c
+    # one estimate per plant measurement (none for the garbage), all finite
+    meas = run.joint(T.MEASUREMENT)
+    est = run.joint(T.STATE_ESTIMATE)
+    w = (est.stamp_ns >= ev.t_fault_ns) & (est.stamp_ns < ev.t_end_ns)
+    plant_stamps = set(run.joint(T.PLANT_STATE).stamp_ns.tolist())
+    assert set(est.stamp_ns[w].tolist()) <= plant_stamps
+    assert len(meas) > len(est)                              # the garbage was recorded too
+    _estimates_finite(run)
+    _torque_ok(run, ev)
+    obs = _statuses(run, "observer", ev.t_fault_ns, ev.t_end_ns + 500_000_000, inj)
+    assert any(s["level"] == I.WARN and "refused measurements" in s["message"] for s in obs)
+
+
+def test_garbage_references_are_refused_and_the_reference_kept(bad_inputs):
+    inj, run, rep = bad_inputs
+    ev, r = _events(inj)["garbage-references"], rep["garbage-references"]
+    assert ev.garbage_sent >= 10, ev
+    assert r["node_counts"]["controller refused_references"] >= TOL["garbage_min_refused"], r
+    ctrl = _statuses(run, "controller", ev.t_fault_ns, ev.t_end_ns + 500_000_000, inj)
+    assert ctrl and all(float(s["values"]["q_ref_rad"]) == 0.5 for s in ctrl), ctrl
+    _torque_ok(run, ev)
+
+
+def test_sensor_nan_gives_predict_only_steps_and_finite_estimates(bad_inputs):
+    inj, run, rep = bad_inputs
+    ev, r = _events(inj)["sensor-nan"], rep["sensor-nan"]
+    c = r["node_counts"]
+    assert c["plant sensor_fault_measurements"] >= 100, c       # 0.2 s at 1 kHz
+    assert c["observer invalid_measurements"] >= c["plant sensor_fault_measurements"] - 5, c
+    meas = run.joint(T.MEASUREMENT)
+    w = (meas.stamp_ns >= ev.t_fault_ns) & (meas.stamp_ns < ev.t_end_ns)
+    assert np.isnan(meas.position[w]).any()
+    _estimates_finite(run)
+    _torque_ok(run, ev)
+    plant = _statuses(run, "plant", ev.t_fault_ns, ev.t_end_ns + 500_000_000, inj)
+    assert any(s["level"] == I.WARN and "sensor fault" in s["message"] for s in plant), plant
+    obs = _statuses(run, "observer", ev.t_fault_ns, ev.t_end_ns + 500_000_000, inj)
+    assert any(s["level"] == I.WARN and "invalid measurements" in s["message"] for s in obs)
+
+
+def test_solver_trouble_shifted_plan_then_safe_stop_then_recovery(bad_inputs):
+    inj, run, rep = bad_inputs
+    ev, r = _events(inj)["solver-trouble"], rep["solver-trouble"]
+    c = r["node_counts"]
+    assert c["controller fallbacks"] >= 10 and c["controller max consecutive_failures"] >= 10, c
+    ctrl = _statuses(run, "controller", ev.t_fault_ns, ev.t_end_ns, inj)
+    assert any(s["level"] == I.ERROR and "QP failed" in s["message"] for s in ctrl), ctrl
+    # the torque ramps to zero within the move limit and stays there to the end of the fault
+    st, tau, age = _window(run, ev.t_fault_ns, ev.t_end_ns)
+    assert np.all(_rate_per_command(tau, age) <= DTAU_MAX_NM + TOL["dtau_slack_nm"])
+    last = st >= ev.t_end_ns - 100_000_000
+    assert np.mean(tau[last] == 0.0) >= 0.9, tau[last]
+    # solved again after the settings are back
+    after = _statuses(run, "controller", ev.t_end_ns + 300_000_000, ev.t_end_ns + 2_000_000_000,
+                      inj)
+    assert after and int(after[-1]["values"]["consecutive_failures"]) == 0, after
+
+
+def test_pid_holds_on_garbage_and_nan_measurements(pid_inputs):
+    inj, run, rep = pid_inputs
+    evs = _events(inj)
+    r = _by_case(I.fault_report(run, inj, watchdog_s=WATCHDOG_S, dt_s=DT_S))
+    assert r["garbage-measurements"]["node_counts"]["pid invalid_inputs"] >= 1, r
+    # the garbage got the safe command, which the plant refused (stamps it never published)
+    counts = r["garbage-measurements"]["plant_counts"]
+    assert int(counts["refused_unknown_stamp"]) >= TOL["garbage_min_refused"], counts
+    _torque_ok(run, evs["garbage-measurements"])
+    c = r["sensor-nan"]["node_counts"]
+    assert c["pid held_outputs"] >= c["plant sensor_fault_measurements"] - 5 >= 95, c
+    # held: the applied torque over the dropout is the last output before it (no zero, no NaN)
+    _st, tau, _age = _window(run, evs["sensor-nan"].t_fault_ns + 20_000_000,
+                             evs["sensor-nan"].t_end_ns)
+    assert tau.size and np.all(np.isfinite(tau)) and np.ptp(tau) < 0.05, np.ptp(tau)

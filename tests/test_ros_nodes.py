@@ -76,16 +76,25 @@ def test_observer_lockstep_waits_for_the_previous_command(ctx):
         np.testing.assert_array_equal(est[-1].position, want["position"])
         np.testing.assert_array_equal(est[-1].velocity, want["velocity"])
         assert est[-1].stamp_ns == 2_000_000
-        # old or repeated measurements are dropped; garbage is predict-only, still finite
+        # old or repeated measurements are dropped; NaN is predict-only, still finite
         node._on_measurement(MEAS.encode(1_000_000, ys[1]))
         assert node.n_dropped == 1 and len(est) == 3
         node._on_command(CMD.encode(2_000_000, None, None, [0.0]))
         node._on_measurement(MEAS.encode(3_000_000, [math.nan, 0.0]))
+        assert len(est) == 4 and node.n_invalid == 1 and node.observer.n_predict_only == 1
+        assert np.all(np.isfinite(est[-1].position)) and np.all(np.isfinite(est[-1].velocity))
+        # wrong names or sizes, undecodable bytes: refused, no step, no estimate
+        x_before = node.observer.x_hat.copy()
         node._on_command(CMD.encode(3_000_000, None, None, [0.0]))
         node._on_measurement(JointStateCodec(("crank",)).encode(4_000_000, [1.0]))
-        assert len(est) == 5 and node.n_invalid == 2
-        assert node.observer.n_predict_only == 2
-        assert np.all(np.isfinite(est[-1].position)) and np.all(np.isfinite(est[-1].velocity))
+        node._on_measurement(MEAS.encode(4_000_000, []))
+        node._on_measurement(b"\x00\x01\x00\x00\x01")
+        assert len(est) == 4 and node.n_refused == 3 and node.n_invalid == 1
+        assert node.observer.n_predict_only == 1
+        np.testing.assert_array_equal(node.observer.x_hat, x_before)
+        node._on_measurement(MEAS.encode(4_000_000, ys[3]))   # the real one still goes through
+        assert len(est) == 5 and est[-1].stamp_ns == 4_000_000
+        assert not np.array_equal(node.observer.x_hat, x_before)
         node._on_command(CMD.encode(5, None, None, [math.inf]))  # refused, counted
         assert node.n_bad_commands == 1
     finally:

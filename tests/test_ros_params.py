@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import numpy as np
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
@@ -19,6 +20,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy  # noqa
 from flexmpc_ros.control.pid import PidConfig  # noqa: E402
 from flexmpc_ros.recording import topics as T  # noqa: E402
 from flexmpc_ros.ros import launcher as L  # noqa: E402
+from flexmpc_ros.ros.codec import JointStateCodec  # noqa: E402
 from flexmpc_ros.ros.common import qos, qos_from_dict, qos_to_dict, state_from_estimate  # noqa: E402
 from flexmpc_ros.ros.params import ConfigParameters, Perturbations, perturbations_of  # noqa: E402
 from flexmpc_ros.sim.closedloop import Scenario  # noqa: E402
@@ -148,6 +150,29 @@ def test_plant_node_refuses_bad_operation_at_start(ctx):
     with pytest.raises(ValueError, match="control_dt_s"):
         PlantNode(context=ctx, start_parameter_services=False,
                   parameter_overrides=[Parameter("control_dt_s", value=0.0015)])
+    with pytest.raises(ValueError, match="sensor_fault"):
+        PlantNode(context=ctx, start_parameter_services=False,
+                  parameter_overrides=[Parameter("sensor_fault", value="nan_everything")])
+
+
+def test_plant_sensor_fault_is_set_at_run_time_and_refused_when_unknown(ctx):
+    from flexmpc_ros.ros.plant_node import PlantNode
+
+    node = PlantNode(context=ctx, start_parameter_services=False)
+    try:
+        res = node.set_parameters([Parameter("sensor_fault", value="bogus")])[0]
+        assert not res.successful and "sensor_fault" in res.reason
+        assert node.set_parameters([Parameter("sensor_fault", value="nan_u10")])[0].successful
+        node._on_watch()                      # takes the update
+        sent = []
+        node.pub_meas.publish = sent.append
+        node._publish_measurement(1_000, 0)
+        y = JointStateCodec(T.MEASUREMENT_NAMES).decode(sent[-1]).position
+        assert np.isfinite(y[0]) and np.isnan(y[1]) and node.n_sensor_fault == 1
+        level, message, _values = node._status()
+        assert level == 1 and "emulated sensor fault nan_u10" in message
+    finally:
+        node.destroy_node()
 
 
 def test_pid_node_gains_change_at_run_time(ctx):

@@ -36,6 +36,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
+import numpy as np
+
 ANTIWINDUP_MODES = ("none", "back_calculation", "conditional_integration")
 DERIVATIVE_MODES = ("measurement", "error")
 
@@ -239,3 +241,55 @@ class PidController:
         self.last_unclamped_nm = v
         self.last_output_nm = u
         return u
+
+
+def closed_loop_matrix(sysd, config: PidConfig, delay_steps: int = 0) -> np.ndarray:
+    """State matrix of the linear closed loop of a discrete plant and this PID (no clamp).
+
+    The PID of :class:`PidController` (``derivative_on="measurement"``, reference 0) on the
+    first output of ``sysd``, its command reaching the plant ``delay_steps`` periods late.
+    The loop is stable when every eigenvalue lies inside the unit circle.
+
+    Parameters
+    ----------
+    sysd : LinearSystem
+        Discrete plant (its ``dt_s`` is the PID's period), input 0 the torque.
+    config : PidConfig
+    delay_steps : int
+        Whole periods between the PID's output and the plant's input (>= 0).
+
+    Returns
+    -------
+    ndarray, shape ``(n + 3 + delay_steps, n + 3 + delay_steps)``
+        States ``[x, D, I, s_prev, u_{k-1}, ..., u_{k-d}]``.
+    """
+    if not sysd.is_discrete:
+        raise ValueError("closed_loop_matrix needs a discrete system")
+    d = int(delay_steps)
+    if d < 0:
+        raise ValueError(f"delay_steps must be >= 0, got {delay_steps!r}")
+    dt = float(sysd.dt_s)
+    A, B, C = sysd.A, sysd.B[:, :1], sysd.C[:1]
+    n = A.shape[0]
+    c = config
+    a, b = c.tf_s / (c.tf_s + dt), c.kd / (c.tf_s + dt)
+    # controller z = [D, I, s_prev], s = -y: z_k = Ac z_{k-1} + Bc y_k, u_k = Cc z_{k-1} + Dc y_k
+    Ac = np.array([[a, 0.0, -b], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
+    Bc = np.array([[-b], [-c.ki * dt], [-1.0]])
+    Cc = np.array([[a, 1.0, -b]])
+    Dc = np.array([[-c.kp - c.ki * dt - b]])
+    N = n + 3 + d
+    M = np.zeros((N, N))
+    M[n:n + 3, :n] = Bc @ C
+    M[n:n + 3, n:n + 3] = Ac
+    if d == 0:
+        M[:n, :n] = A + B @ Dc @ C
+        M[:n, n:n + 3] = B @ Cc
+    else:
+        M[:n, :n] = A
+        M[:n, N - 1:N] = B                       # the oldest command acts on the plant
+        M[n + 3, :n] = (Dc @ C)[0]
+        M[n + 3, n:n + 3] = Cc[0]
+        for j in range(1, d):
+            M[n + 3 + j, n + 3 + j - 1] = 1.0
+    return M

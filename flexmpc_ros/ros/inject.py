@@ -17,9 +17,10 @@ the launcher's run loop meanwhile (so a killed node is replaced before the launc
   100 Hz (NaN, infinite, wrong name, two positions);
 - ``sensor-nan``: the plant's ``sensor_fault`` parameter set to ``nan_both`` for ``down_s``
   (its measurements read NaN: a sensor dropout), through its parameter service;
-- ``solver-trouble``: the controller's ``mpc.max_iter`` set to 1 and ``mpc.warm_start`` to
-  false for ``down_s`` (every QP stops unsolved: "maximum iterations reached"), then back
-  (the iteration limit alone would not do: at rest the warm start is optimal already);
+- ``solver-trouble``: the controller's ``mpc.max_iter`` set to 1, ``mpc.warm_start`` to
+  false and ``mpc.eps_abs``, ``mpc.eps_rel`` to 1e-15 and 0 for ``down_s`` (every QP stops
+  unsolved: "maximum iterations reached"), then back (the iteration limit alone would not do:
+  at rest the warm start, or even the cold start, is within the usual tolerances);
 - ``kill-plant`` (programmatic only: the run then fails): SIGKILL to the plant, then the CPU
   use of the observer and controller over ``cpu_window_s`` is measured from
   ``/proc/<pid>/stat`` and their ``/diagnostics`` statuses are kept.
@@ -56,7 +57,8 @@ GARBAGE_TOPICS = {"garbage-commands": T.TORQUE_COMMAND, "garbage-measurements": 
 #: the parameter cases: node, {parameter: value during the fault}
 PARAMETER_FAULTS = {"sensor-nan": ("plant", {"sensor_fault": "nan_both"}),
                     "solver-trouble": ("controller", {"mpc.max_iter": 1,
-                                                      "mpc.warm_start": False})}
+                                                      "mpc.warm_start": False,
+                                                      "mpc.eps_abs": 1e-15, "mpc.eps_rel": 0.0})}
 #: ``--inject`` durations other than 0.5 s
 DEFAULT_DOWN_S = {"stop-controller-200ms": 0.2, "sensor-nan": 0.2, "solver-trouble": 0.3}
 #: counters (node, /diagnostics key) whose change over a fault's window its report gives
@@ -591,7 +593,8 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
             rep["plant_counts"] = {k: v[k] for k in (
                 "watchdog_periods", "not_on_time_periods", "missed_commands", "late_commands",
                 "refused_non_finite", "refused_wrong_size", "refused_wrong_name",
-                "refused_malformed", "refused_stale", "overruns") if k in v}
+                "refused_malformed", "refused_stale", "refused_unknown_stamp", "overruns")
+                if k in v}
         out.append(rep)
     return out
 

@@ -729,6 +729,11 @@ def run_graph(
         # the realtime plant applies a command from its next tick: let the MPC know
         scenario = replace(scenario, mpc=replace(
             scenario.mpc or scenario.mpc_config(), delay_steps=1))
+    if mode == "realtime" and scenario.controller == "pid" and scenario.pid is None and not any(
+            name.startswith("pid.") for _n, name, _v in overrides):
+        # the default PID is unstable with that delay: the delay-robust tuning
+        from ..sim.closedloop import realtime_pid_config
+        scenario = replace(scenario, pid=realtime_pid_config())
     bag = Path(bag).resolve()
     bag.parent.mkdir(parents=True, exist_ok=True)
     if bag.exists():

@@ -56,6 +56,20 @@ def default_pid_config() -> PidConfig:
     return PidConfig()
 
 
+def realtime_pid_config() -> PidConfig:
+    """PID for a loop with one period of transport delay (the realtime ROS 2 graph, where the
+    plant applies a command from its next tick).
+
+    The default tuning has almost no margin at the third mode: with one period of delay the
+    linearized loop has an unstable pair at 134 Hz (spectral radius 1.053), and the realtime
+    plant was driven to a dead point within 0.34 s. This tuning keeps every closed-loop pole
+    inside the unit circle with zero or one period of delay (linear analysis at q0 = 0) and
+    keeps the rise time (137 ms against 134 ms), at the cost of damping: about 57 % overshoot
+    instead of 35 % (docs/design.md, "PID in realtime").
+    """
+    return PidConfig(kp=2.0, kd=0.1, tf_s=0.04)
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One closed-loop experiment; defaults are the benchmark's scenario S0."""
