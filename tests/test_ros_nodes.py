@@ -187,6 +187,43 @@ def test_realtime_controller_answers_stale_estimates_with_the_safe_command(ctx):
         node.destroy_node()
 
 
+def test_realtime_mpc_plans_from_the_plants_watchdog_torque(ctx):
+    """While the plant reports its watchdog torque (command age beyond stale_after_s on
+    /flexmpc/applied_command), the next plan starts from that torque, not the last command."""
+    from flexmpc_ros.ros.controller_node import MpcNode
+
+    node = MpcNode(context=ctx, start_parameter_services=False, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("mpc.dtau_max_nm", value=1.0)])
+    cmds = _capture(node)
+    blocks = build_blocks(Scenario(), with_plant=False)
+    nominal = ErlsModel(blocks.scenario.model)
+    est_codec = JointStateCodec(content.state_estimate_names(nominal, blocks.observer))
+    msg = content.state_estimate(0, nominal, blocks.observer)
+    applied = JointStateCodec(T.COMMAND_NAMES)
+
+    def estimate():
+        node._on_input(est_codec.encode(time.time_ns(), msg["position"], msg["velocity"]))
+        return cmds[-1].effort[0]
+
+    try:
+        assert node.sub_applied is not None
+        _reference(node, 0.5)
+        node._on_applied(applied.encode(time.time_ns(), [0.001], None, [0.0]))  # on time
+        taus = [estimate() for _ in range(3)]                 # ramping from rest
+        assert np.all(np.abs(np.diff([0.0, *taus])) <= 1.0 + 1e-9) and taus[-1] > 2.0, taus
+        node._on_applied(applied.encode(time.time_ns(), [0.02], None, [0.0]))   # watchdog
+        t4 = estimate()
+        assert 0.0 < t4 <= 1.0 + 1e-9, t4                    # from the plant's 0, not taus[-1]
+        assert node.n_plant_watchdog_plans == 1
+        node._on_applied(applied.encode(time.time_ns(), [0.001], None, [t4]))  # back
+        t5 = estimate()
+        assert abs(t5 - t4) <= 1.0 + 1e-9 and node.n_plant_watchdog_plans == 1, (t4, t5)
+        node._on_applied(b"\x00\x01")                          # garbage: ignored
+        assert not node.plant_on_watchdog
+    finally:
+        node.destroy_node()
+
+
 def test_pid_node_matches_the_inprocess_pid_and_guards_inputs(ctx):
     from flexmpc_ros.ros.pid_node import PidNode
 

@@ -22,6 +22,14 @@ Bad input and solver trouble:
 - no reference yet: in ``lockstep`` the estimate waits for it (``reference_timeout_s``, then
   the safe command); in ``realtime`` the safe command is sent and the node reports WARN.
 
+Resuming (``realtime``): the MPC's move limit acts on the torque the plant applies, not only on
+the commands sent. The node reads the plant's ``/flexmpc/applied_command`` (best effort, keep
+last 1): while the plant reports a command age beyond ``stale_after_s`` (its watchdog is
+applying the missing-command torque), or after a gap in the estimates, the next plan starts
+from the torque the plant applies (zero by default) instead of the last command, so commands
+that reached the plant too late (a restarted observer or controller is slow at first) cannot
+add up to a torque step beyond ``dtau_max_nm``.
+
 Run-time parameter changes of the weights, limits and solver settings (``mpc.w_*``,
 ``mpc.*_max*``, ``mpc.eps_*`` ...) are validated by building a new ``MpcConfig`` and applied
 before the next step with ``MpcController.update_weights/update_limits/
@@ -36,6 +44,7 @@ from collections import Counter
 from dataclasses import dataclass, field, replace
 
 from rclpy.clock import Clock, ClockType
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
 from ..control.mpc import LIMIT_FIELDS, SOLVER_FIELDS, WEIGHT_FIELDS
@@ -241,6 +250,17 @@ class MpcNode(ControllerBase):
         self.nx = blocks.observer.nstates
         self.est_codec = JointStateCodec(self.est_names)
         self._setup_common(T.STATE_ESTIMATE)
+        # realtime: the torque the plant applies, and whether its watchdog supplies it
+        self.plant_tau = 0.0
+        self.plant_on_watchdog = True             # until the plant says otherwise
+        self.n_plant_watchdog_plans = 0
+        self.sub_applied = None
+        if self.realtime:
+            self.sub_applied = self.create_subscription(
+                JointState, T.APPLIED_COMMAND, self._on_applied, QoSProfile(
+                    depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
+                    durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST),
+                raw=True)
         self.status_counts: Counter[str] = Counter()
         self.iterations = Samples(5000)
         self.solve_time = Samples(5000)
@@ -251,6 +271,24 @@ class MpcNode(ControllerBase):
         self.get_logger().info(
             f"{self.cfg.mode} MPC: Hp {self.mpc.config.hp}, Hc {self.mpc.config.hc}, Ts "
             f"{self.mpc.dt_s * 1e3:g} ms, {self.nx} states")
+
+    def _endpoints(self):
+        subs = {self.input_topic: self.sub_in, T.REFERENCE: self.reference.sub}
+        if self.sub_applied is not None:
+            subs[T.APPLIED_COMMAND] = self.sub_applied
+        return endpoint_counts({T.TORQUE_COMMAND: self.pub_cmd}, subs)
+
+    def _on_applied(self, data: bytes) -> None:
+        try:
+            m = self.cmd_codec.decode(data)
+        except CdrError:
+            return
+        if m.position.shape[0] != 1 or m.effort.shape[0] != 1:
+            return
+        age, tau = float(m.position[0]), float(m.effort[0])
+        if math.isfinite(tau):
+            self.plant_tau = tau
+            self.plant_on_watchdog = not (age <= self.cfg.stale_after_s + 1e-12)
 
     def _take_updates(self) -> None:
         super()._take_updates()
@@ -300,6 +338,10 @@ class MpcNode(ControllerBase):
             # next moves from there (within dtau_max), not from our last command
             u_prev = 0.0
             self.n_resumes += 1
+        elif self.realtime and self.plant_on_watchdog:
+            # the plant applies its watchdog torque, not our commands: plan from that
+            u_prev = self.plant_tau
+            self.n_plant_watchdog_plans += 1
         self._last_input_ns = now
         res = self.mpc.step(x, q_ref, u_prev)
         self.safe_sent = False
@@ -327,6 +369,7 @@ class MpcNode(ControllerBase):
             "qp_solve_time_median_us": stime["median"],
             "qp_solve_time_p99_us": stime["p99"],
             "qp_solve_time_max_us": stime["max"],
+            "plans_from_watchdog_torque": self.n_plant_watchdog_plans,
             "fallbacks": self.mpc.n_fallbacks,
             "consecutive_failures": self.mpc.consecutive_failures,
             "invalid_estimates": self.mpc.n_invalid_inputs,
