@@ -187,9 +187,10 @@ def test_realtime_controller_answers_stale_estimates_with_the_safe_command(ctx):
         node.destroy_node()
 
 
-def test_realtime_mpc_plans_from_the_plants_watchdog_torque(ctx):
-    """While the plant reports its watchdog torque (command age beyond stale_after_s on
-    /flexmpc/applied_command), the next plan starts from that torque, not the last command."""
+def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_command(ctx):
+    """The estimate relays the torque in force at the plant (effort of its first joint): when
+    that is more than dtau_max from the last command (the watchdog's zero), the plan starts
+    from it, so the applied torque moves within dtau_max; otherwise from the last command."""
     from flexmpc_ros.ros.controller_node import MpcNode
 
     node = MpcNode(context=ctx, start_parameter_services=False, parameter_overrides=[
@@ -197,29 +198,41 @@ def test_realtime_mpc_plans_from_the_plants_watchdog_torque(ctx):
     cmds = _capture(node)
     blocks = build_blocks(Scenario(), with_plant=False)
     nominal = ErlsModel(blocks.scenario.model)
-    est_codec = JointStateCodec(content.state_estimate_names(nominal, blocks.observer))
+    names = content.state_estimate_names(nominal, blocks.observer)
+    est_codec = JointStateCodec(names)
     msg = content.state_estimate(0, nominal, blocks.observer)
-    applied = JointStateCodec(T.COMMAND_NAMES)
 
-    def estimate():
-        node._on_input(est_codec.encode(time.time_ns(), msg["position"], msg["velocity"]))
+    def estimate(tau_plant):
+        effort = np.zeros(len(names))
+        effort[0] = tau_plant
+        node._on_input(est_codec.encode(time.time_ns(), msg["position"], msg["velocity"],
+                                        effort))
         return cmds[-1].effort[0]
 
     try:
-        assert node.sub_applied is not None
         _reference(node, 0.5)
-        node._on_applied(applied.encode(time.time_ns(), [0.001], None, [0.0]))  # on time
-        taus = [estimate() for _ in range(3)]                 # ramping from rest
+        taus = [estimate(0.0)]
+        for _ in range(2):                                    # the plant follows the commands
+            taus.append(estimate(taus[-1]))
         assert np.all(np.abs(np.diff([0.0, *taus])) <= 1.0 + 1e-9) and taus[-1] > 2.0, taus
-        node._on_applied(applied.encode(time.time_ns(), [0.02], None, [0.0]))   # watchdog
-        t4 = estimate()
-        assert 0.0 < t4 <= 1.0 + 1e-9, t4                    # from the plant's 0, not taus[-1]
-        assert node.n_plant_watchdog_plans == 1
-        node._on_applied(applied.encode(time.time_ns(), [0.001], None, [t4]))  # back
-        t5 = estimate()
-        assert abs(t5 - t4) <= 1.0 + 1e-9 and node.n_plant_watchdog_plans == 1, (t4, t5)
-        node._on_applied(b"\x00\x01")                          # garbage: ignored
-        assert not node.plant_on_watchdog
+        assert node.n_plant_torque_plans == 0
+        t4 = estimate(0.0)                                     # the watchdog's zero at the plant
+        assert 0.0 < t4 <= 1.0 + 1e-9, t4                      # from 0, not from taus[-1]
+        assert node.n_plant_torque_plans == 1
+        t5 = estimate(0.5 * t4)            # behind, but within dtau_max: from t4 again
+        assert abs(t5 - t4) <= 1.0 + 1e-9 and node.n_plant_torque_plans == 1, (t4, t5)
+        t6 = estimate(math.nan)                                # no torque relayed: as before
+        assert abs(t6 - t5) <= 1.0 + 1e-9 and node.n_plant_torque_plans == 1
+        for _ in range(2):
+            t6 = estimate(t6)
+        assert t6 > 2.0, t6
+        # a stale estimate gets the safe zero; it answers an old stamp, the plant keeps t6
+        node._on_input(est_codec.encode(time.time_ns() - 50_000_000, msg["position"],
+                                        msg["velocity"], np.zeros(len(names))))
+        assert cmds[-1].effort[0] == 0.0 and node.n_stale == 1
+        t7 = estimate(t6)
+        assert t7 > 1.0 and abs(t7 - t6) <= 1.0 + 1e-9, (t6, t7)        # from t6, not from 0
+        assert node.n_plant_torque_plans == 2
     finally:
         node.destroy_node()
 

@@ -309,6 +309,17 @@ class FlexNode(Node):
     stop_requested: bool = False
     _done: Future | None = None
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.t_created = time.monotonic()
+
+    def input_age_s(self, last_rx: float | None) -> tuple[float, bool]:
+        """Seconds since the last input (``last_rx``, monotonic) or, if none came yet, since
+        the node was created; and whether one came."""
+        if last_rx is None:
+            return time.monotonic() - self.t_created, False
+        return time.monotonic() - last_rx, True
+
     @property
     def done_future(self) -> Future:
         """Completed when the node is finished (the executor then returns at once)."""

@@ -22,18 +22,13 @@ Bad input and solver trouble:
 - no reference yet: in ``lockstep`` the estimate waits for it (``reference_timeout_s``, then
   the safe command); in ``realtime`` the safe command is sent and the node reports WARN.
 
-Resuming (``realtime``): the MPC's move limit acts on the torque the plant applies, not only on
-the commands sent. The node reads the plant's ``/flexmpc/applied_command`` (best effort, keep
-last 1): while the plant reports a command age beyond ``stale_after_s`` (its watchdog is
-applying the missing-command torque), or after a gap in the estimates, the next plan starts
-from the torque the plant applies (zero by default) instead of the last command, so commands
-that reached the plant too late (a restarted observer or controller is slow at first) cannot
-add up to a torque step beyond ``dtau_max_nm``.
-
-Run-time parameter changes of the weights, limits and solver settings (``mpc.w_*``,
-``mpc.*_max*``, ``mpc.eps_*`` ...) are validated by building a new ``MpcConfig`` and applied
-before the next step with ``MpcController.update_weights/update_limits/
-update_solver_settings``; horizons and structure are read-only.
+Resuming (``realtime``): the MPC's move limit must act on the torque the plant applies, not
+only on the commands sent. The estimate carries, as the effort of its first joint, the torque
+the plant had in force when it measured (the observer relays it from the measurement). If that
+differs from the last command by more than ``dtau_max_nm`` (the plant's watchdog applied zero
+while the answers came too late: a restarted observer or controller is slow at first; a safe
+command answered a stamp older than the plant's command and was not applied), or after a gap in
+the estimates, the next plan starts from the plant's torque (from zero if none is reported).
 """
 from __future__ import annotations
 
@@ -44,7 +39,6 @@ from collections import Counter
 from dataclasses import dataclass, field, replace
 
 from rclpy.clock import Clock, ClockType
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
 from ..control.mpc import LIMIT_FIELDS, SOLVER_FIELDS, WEIGHT_FIELDS
@@ -209,12 +203,12 @@ class ControllerBase(FlexNode):
             "step_max_us": st["max"],
             "last_command_nm": self.last_cmd,
         }
-        age = None if self.last_rx is None else time.monotonic() - self.last_rx
-        values["input_age_s"] = math.nan if age is None else age
+        age, any_rx = self.input_age_s(self.last_rx)
+        values["input_age_s"] = age if any_rx else math.nan
         # lockstep inputs pause whenever the plant waits: staleness is a realtime notion
-        if self.realtime and self.n_in and age is not None and age > max(
-                self.cfg.stale_after_s, 0.5):
-            return values, (WARN, f"stale input: no {self.input_topic} for {age:.2f} s")
+        if self.realtime and age > max(self.cfg.stale_after_s, 0.5):
+            since = "" if any_rx else " (none since the start)"
+            return values, (WARN, f"stale input: no {self.input_topic} for {age:.2f} s{since}")
         now = {k: values[k] for k in ("invalid_inputs", "stale_inputs", "safe_commands")}
         news = {k: v - self._last_report.get(k, 0) for k, v in now.items()}
         self._last_report = now
@@ -235,7 +229,8 @@ class MpcNode(ControllerBase):
         from ..sim.closedloop import build_blocks
 
         self.node_params = ConfigParameters(
-            self, ControllerNodeConfig, read_only=("mode", "diagnostics_period_s"))
+            self, ControllerNodeConfig,
+            read_only=("mode", "diagnostics_period_s"))
         self.scenario_params = ScenarioParameters(
             self, "mpc", ("control_dt_s", "q0_rad", "tau_max_nm"), model=True, observer=True,
             mpc=True)
@@ -250,17 +245,7 @@ class MpcNode(ControllerBase):
         self.nx = blocks.observer.nstates
         self.est_codec = JointStateCodec(self.est_names)
         self._setup_common(T.STATE_ESTIMATE)
-        # realtime: the torque the plant applies, and whether its watchdog supplies it
-        self.plant_tau = 0.0
-        self.plant_on_watchdog = True             # until the plant says otherwise
-        self.n_plant_watchdog_plans = 0
-        self.sub_applied = None
-        if self.realtime:
-            self.sub_applied = self.create_subscription(
-                JointState, T.APPLIED_COMMAND, self._on_applied, QoSProfile(
-                    depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
-                    durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST),
-                raw=True)
+        self.n_plant_torque_plans = 0         # plans from the torque the plant reports
         self.status_counts: Counter[str] = Counter()
         self.iterations = Samples(5000)
         self.solve_time = Samples(5000)
@@ -271,24 +256,6 @@ class MpcNode(ControllerBase):
         self.get_logger().info(
             f"{self.cfg.mode} MPC: Hp {self.mpc.config.hp}, Hc {self.mpc.config.hc}, Ts "
             f"{self.mpc.dt_s * 1e3:g} ms, {self.nx} states")
-
-    def _endpoints(self):
-        subs = {self.input_topic: self.sub_in, T.REFERENCE: self.reference.sub}
-        if self.sub_applied is not None:
-            subs[T.APPLIED_COMMAND] = self.sub_applied
-        return endpoint_counts({T.TORQUE_COMMAND: self.pub_cmd}, subs)
-
-    def _on_applied(self, data: bytes) -> None:
-        try:
-            m = self.cmd_codec.decode(data)
-        except CdrError:
-            return
-        if m.position.shape[0] != 1 or m.effort.shape[0] != 1:
-            return
-        age, tau = float(m.position[0]), float(m.effort[0])
-        if math.isfinite(tau):
-            self.plant_tau = tau
-            self.plant_on_watchdog = not (age <= self.cfg.stale_after_s + 1e-12)
 
     def _take_updates(self) -> None:
         super()._take_updates()
@@ -332,16 +299,22 @@ class MpcNode(ControllerBase):
         t0 = time.perf_counter()
         u_prev = self.last_cmd if self.safe_sent else None
         now = wall_ns()
-        if (self.realtime and self._last_input_ns is not None
-                and (now - self._last_input_ns) * 1e-9 > self.cfg.stale_after_s):
-            # after an input gap the plant's watchdog has been applying zero torque: plan the
-            # next moves from there (within dtau_max), not from our last command
-            u_prev = 0.0
-            self.n_resumes += 1
-        elif self.realtime and self.plant_on_watchdog:
-            # the plant applies its watchdog torque, not our commands: plan from that
-            u_prev = self.plant_tau
-            self.n_plant_watchdog_plans += 1
+        if self.realtime:
+            # the torque in force at the plant when it measured (relayed by the observer).
+            # After an input gap the plant's watchdog has been applying zero torque, or a safe
+            # command (answering an old stamp) or our answers came too late to be applied: if
+            # the plant's torque is not about our last command, the move limit acts on it
+            gap = (self._last_input_ns is not None
+                   and (now - self._last_input_ns) * 1e-9 > self.cfg.stale_after_s)
+            tau_plant = float(m.effort[0]) if m.effort.shape[0] else math.nan
+            dmax = self.mpc.config.dtau_max_nm
+            if math.isfinite(tau_plant) and (
+                    gap or abs(tau_plant - self.last_cmd) > dmax + 1e-9):
+                u_prev = tau_plant
+                self.n_plant_torque_plans += 1
+            elif gap:
+                u_prev = 0.0  # no torque reported: the watchdog's
+            self.n_resumes += int(gap)
         self._last_input_ns = now
         res = self.mpc.step(x, q_ref, u_prev)
         self.safe_sent = False
@@ -369,7 +342,7 @@ class MpcNode(ControllerBase):
             "qp_solve_time_median_us": stime["median"],
             "qp_solve_time_p99_us": stime["p99"],
             "qp_solve_time_max_us": stime["max"],
-            "plans_from_watchdog_torque": self.n_plant_watchdog_plans,
+            "plans_from_plant_torque": self.n_plant_torque_plans,
             "fallbacks": self.mpc.n_fallbacks,
             "consecutive_failures": self.mpc.consecutive_failures,
             "invalid_estimates": self.mpc.n_invalid_inputs,

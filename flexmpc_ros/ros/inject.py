@@ -21,6 +21,9 @@ the launcher's run loop meanwhile (so a killed node is replaced before the launc
   false and ``mpc.eps_abs``, ``mpc.eps_rel`` to 1e-15 and 0 for ``down_s`` (every QP stops
   unsolved: "maximum iterations reached"), then back (the iteration limit alone would not do:
   at rest the warm start, or even the cold start, is within the usual tolerances);
+- ``bad-parameters``: invalid run-time changes sent to the controller's parameter service one
+  by one (a negative weight, a horizon, the mode, a non-finite limit, a wrong type, a soft
+  limit with min > max): each must be refused with a reason, and the run goes on;
 - ``kill-plant`` (programmatic only: the run then fails): SIGKILL to the plant, then the CPU
   use of the observer and controller over ``cpu_window_s`` is measured from
   ``/proc/<pid>/stat`` and their ``/diagnostics`` statuses are kept.
@@ -35,6 +38,7 @@ import contextlib
 import math
 import os
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -45,12 +49,18 @@ from ..recording import topics as T
 
 #: cases of ``flexmpc run --inject``
 CLI_CASES = ("kill-controller", "kill-observer", "stop-controller-200ms", "garbage-commands",
-             "garbage-measurements", "garbage-references", "sensor-nan", "solver-trouble")
+             "garbage-measurements", "garbage-references", "sensor-nan", "solver-trouble",
+             "bad-parameters")
 CASES = CLI_CASES + ("kill-plant",)
 CASE_NODE = {"kill-controller": "controller", "kill-observer": "observer",
              "stop-controller-200ms": "controller", "garbage-commands": None,
              "garbage-measurements": None, "garbage-references": None,
-             "sensor-nan": "plant", "solver-trouble": "controller", "kill-plant": "plant"}
+             "sensor-nan": "plant", "solver-trouble": "controller", "bad-parameters": "controller",
+             "kill-plant": "plant"}
+#: ``bad-parameters``: invalid changes of the MPC controller, each set (atomically) on its own
+BAD_PARAMETERS = ({"mpc.w_u10": -1.0}, {"mpc.hc": 80}, {"mpc.hp": 10}, {"mode": "lockstep"},
+                  {"mpc.dtau_max_nm": math.nan}, {"mpc.w_q": "heavy"}, {"stale_after_s": -0.1},
+                  {"mpc.q_min_rad": 1.0, "mpc.q_max_rad": 0.5})
 #: the garbage cases: topic, and the subscriptions the garbage publisher must have matched
 GARBAGE_TOPICS = {"garbage-commands": T.TORQUE_COMMAND, "garbage-measurements": T.MEASUREMENT,
                   "garbage-references": T.REFERENCE}
@@ -312,6 +322,34 @@ class _Watcher:
         self.rclpy.try_shutdown(context=self.ctx)
 
 
+class _Slot:
+    """An empty participant that takes the lowest free Fast DDS participant id: made right
+    after a kill -9, it holds the dead node's id (and its ports) so that the restarted node gets
+    a fresh one. The survivors keep the dead participant until its lease ends (4 s, the
+    package's profile); a restart on the same id was then not given data for 1-3 s, at times
+    not before the run ended (restarts on a fresh id: 0.01-0.3 s; docs/design.md)."""
+
+    def __init__(self, domain_id: int):
+        import rclpy
+
+        from . import launcher as L
+
+        self.rclpy = rclpy
+        with L._discovery_env("localhost"):
+            self.ctx = rclpy.Context()
+            rclpy.init(context=self.ctx, domain_id=domain_id,
+                       signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        # rmw_fastrtps creates the participant with the context's first node
+        self.node = rclpy.create_node("flexmpc_injector_slot", context=self.ctx,
+                                      start_parameter_services=False,
+                                      enable_rosout=False)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.ctx)
+
+
 # ---------------------------------------------------------------------- injector
 def _in_thread(fn, priority: int | None):
     """``fn()`` in a new thread running SCHED_FIFO at ``priority`` (unchanged if None, 0 or not
@@ -354,6 +392,7 @@ class FaultEvent:
     garbage_subscribers: int = 0      # subscriptions the garbage publisher had matched
     cpu_fraction: dict[str, float] = field(default_factory=dict)
     statuses: dict[str, dict] = field(default_factory=dict)  # last status per node, at the end
+    refusals: dict[str, str | None] = field(default_factory=dict)  # bad-parameters: reasons
     error: str | None = None
 
 
@@ -387,6 +426,8 @@ class FaultInjector:
         self.diagnostics: list[tuple[int, str, dict]] = []
         # the injector's own threads: below every node (the recorder has rt_priority)
         self._own_priority = max(int(rt_priority) - 1, 1) if rt_priority else None
+        self._slots: list[_Slot] = []
+        self._domain = 0
 
     def __call__(self, procs) -> None:
         self._run(procs)
@@ -396,7 +437,7 @@ class FaultInjector:
 
         self.t_start_ns = time.time_ns()
         t0 = time.monotonic()
-        domain = int(procs.env["ROS_DOMAIN_ID"])
+        domain = self._domain = int(procs.env["ROS_DOMAIN_ID"])
         # its middleware threads inherit the creating thread's policy: with SCHED_FIFO beside
         # the realtime nodes it discovers them in ms instead of seconds (normal priority)
         watcher = _in_thread(lambda: _Watcher(domain), self._own_priority)
@@ -415,17 +456,37 @@ class FaultInjector:
             with watcher.lock:
                 self.diagnostics = list(watcher.log)
             watcher.close()
+            for slot in self._slots:
+                slot.close()
+            self._slots.clear()
 
     def _one(self, f: Fault, procs, watcher: _Watcher, L) -> FaultEvent:
         name = CASE_NODE[f.case]
         ev = FaultEvent(f.case, time.time_ns())
         if f.case in GARBAGE_TOPICS:
             topic = GARBAGE_TOPICS[f.case]
-            ev.garbage_sent = watcher.send_garbage(f.down_s, topic)
+            # beside realtime nodes the sending thread needs their scheduling too
+            ev.garbage_sent = _in_thread(lambda: watcher.send_garbage(f.down_s, topic),
+                                         self._own_priority)
             ev.garbage_subscribers = watcher.matched
             ev.t_end_ns = time.time_ns()
             if ev.garbage_subscribers < 2:
                 ev.error = f"the garbage publisher had not matched {topic}'s readers within 5 s"
+            return ev
+        if f.case == "bad-parameters":
+            if "controller" not in procs.procs:
+                ev.error = "no MPC controller in this graph"
+                return ev
+            try:
+                for values in BAD_PARAMETERS:
+                    key = ", ".join(f"{k}={v!r}" for k, v in values.items())
+                    ev.refusals[key] = watcher.set_parameters("controller", values)
+            except TimeoutError as exc:
+                ev.error = f"controller parameters: {exc}"
+            ev.t_end_ns = time.time_ns()
+            taken = [n for n, why in ev.refusals.items() if why is None]
+            if taken and ev.error is None:
+                ev.error = f"invalid values were taken: {taken}"
             return ev
         if f.case in PARAMETER_FAULTS:
             node, values = PARAMETER_FAULTS[f.case]
@@ -467,7 +528,13 @@ class FaultInjector:
             with watcher.lock:
                 ev.statuses = {n: st for _t, n, st in watcher.log}
             return ev
-        time.sleep(f.down_s)
+        # the killed node's participant id: taken, so that the restart gets a fresh one
+        t_kill = time.monotonic()
+        try:
+            self._slots.append(_in_thread(lambda: _Slot(self._domain), self._own_priority))
+        except Exception as exc:  # noqa: BLE001 - the restart goes on without it
+            print(f"fault injection: no participant slot ({exc})", file=sys.stderr)
+        time.sleep(max(f.down_s - (time.monotonic() - t_kill), 0.0))
         t_restart = time.monotonic()
         ev.t_end_ns = time.time_ns()
         # same command line and parameter file, from the launcher's thread (a node started from
@@ -554,10 +621,19 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
             rep["garbage_subscribers"] = ev.garbage_subscribers
         if ev.cpu_fraction:
             rep["cpu_fraction"] = dict(ev.cpu_fraction)
+        if ev.refusals:
+            rep["refusals"] = dict(ev.refusals)
         # the last fault's window takes the plant's final status too (sent after its last tick)
         t1_diag = t1 if i + 1 < len(evs) else t1 + 2_000_000_000
-        diag = _diag_between(run, ev.t_fault_ns, t1_diag) or [
-            (t, n, s_) for t, n, s_ in injector.diagnostics if ev.t_fault_ns <= t <= t1_diag]
+        # recorded and as the injector received them (a busy recorder or node may miss or
+        # delay some); counters also from the statuses up to 0.5 s after the fault's end
+        # (nodes report every 0.2 s: the next fault may start at once)
+        def diag_in(t0, t1_):
+            return _diag_between(run, t0, t1_) + [
+                (t, n, s_) for t, n, s_ in injector.diagnostics if t0 <= t <= t1_]
+
+        diag = diag_in(ev.t_fault_ns, t1_diag)
+        diag_counts = diag_in(ev.t_fault_ns, max(t1_diag, t_end + 500_000_000))
         levels: dict[str, dict] = {}
         for _t, n, sts in diag:
             d = levels.setdefault(n, {"max_level": 0, "messages": []})
@@ -565,11 +641,10 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
             if sts["level"] > OK and sts["message"] not in d["messages"]:
                 d["messages"].append(sts["message"])
         rep["diagnostics"] = levels
-        before = _diag_between(run, 0, ev.t_fault_ns) or [
-            (t, n, s_) for t, n, s_ in injector.diagnostics if t <= ev.t_fault_ns]
+        before = sorted(diag_in(0, ev.t_fault_ns), key=lambda d: d[0])
         counts = {}
         for node, key in CASE_COUNTERS.get(ev.case, ()):
-            v1 = [float(s_["values"][key]) for _t, n, s_ in diag
+            v1 = [float(s_["values"][key]) for _t, n, s_ in diag_counts
                   if n == node and key in s_["values"]]
             if not v1:
                 continue
@@ -577,7 +652,7 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
                   if n == node and key in s_["values"]]
             counts[f"{node} {key}"] = int(max(v1) - (v0[-1] if v0 else 0.0))
         if ev.case == "solver-trouble":
-            cf = [float(s_["values"]["consecutive_failures"]) for _t, n, s_ in diag
+            cf = [float(s_["values"]["consecutive_failures"]) for _t, n, s_ in diag_counts
                   if n == "controller" and "consecutive_failures" in s_["values"]]
             counts["controller max consecutive_failures"] = int(max(cf)) if cf else 0
         if counts:
@@ -620,6 +695,8 @@ def format_report(reports: list[dict]) -> str:
             lines.append(f"  plant {k}: {v}")
         for k, v in r.get("node_counts", {}).items():
             lines.append(f"  {k}: +{v}" if "max" not in k else f"  {k}: {v}")
+        for k, why in r.get("refusals", {}).items():
+            lines.append(f"  refused {k}: {why}")
         if "estimates" in r:
             lines.append(f"  estimates: {r['estimates']} (all finite: {r['estimates_finite']})")
         names = ("OK", "WARN", "ERROR", "STALE")

@@ -492,9 +492,7 @@ def expected_matches(controller: str, mode: str, topics: Iterable[str] | None = 
     }
     subs: dict[str, list[str]] = {
         T.MEASUREMENT: ["observer"] if controller == "mpc" else ["pid"],
-        T.PLANT_STATE: [],
-        # realtime: the MPC reads the applied torque (its plan restarts from the watchdog's)
-        T.APPLIED_COMMAND: ["controller"] if controller == "mpc" and not sim else [],
+        T.PLANT_STATE: [], T.APPLIED_COMMAND: [],
         T.TORQUE_COMMAND: ["plant"] + (["observer"] if controller == "mpc" else []),
         T.REFERENCE: [ctrl],
         T.STATE_ESTIMATE: ["controller"] if controller == "mpc" else [],
@@ -510,8 +508,7 @@ def expected_matches(controller: str, mode: str, topics: Iterable[str] | None = 
     }
     reported_sub = {
         "plant": [T.TORQUE_COMMAND], "observer": [T.MEASUREMENT, T.TORQUE_COMMAND],
-        "controller": [T.STATE_ESTIMATE, T.REFERENCE] + ([] if sim else [T.APPLIED_COMMAND]),
-        "pid": [T.MEASUREMENT, T.REFERENCE],
+        "controller": [T.STATE_ESTIMATE, T.REFERENCE], "pid": [T.MEASUREMENT, T.REFERENCE],
         "recorder": sorted(recorded),
     }
     for node in out:

@@ -128,7 +128,7 @@ class ObserverNode(FlexNode):
         self.commands: OrderedDict[int, float] = OrderedDict()
         self.stamps: deque[int] = deque(maxlen=4)   # stamps of the processed measurements
         self.u_prev = 0.0
-        self.pending: tuple[int, np.ndarray | None] | None = None
+        self.pending: tuple[int, np.ndarray | None, float] | None = None
         self.pending_deadline = 0.0
         self.last_rx = None
         self.n_meas = 0
@@ -136,6 +136,7 @@ class ObserverNode(FlexNode):
         self.n_stale = 0
         self.n_dropped = 0
         self.n_refused = 0                  # not decodable, wrong names or sizes: no step
+        self._effort = np.zeros(len(self.est_names))  # [torque in force at the plant, 0 ...]
         self.n_sync_wait = 0
         self.n_sync_miss = 0
         self.n_bad_commands = 0
@@ -168,9 +169,8 @@ class ObserverNode(FlexNode):
         while len(self.commands) > 64:
             self.commands.popitem(last=False)
         if self.pending is not None and self._needed_stamp() == m.stamp_ns:
-            stamp, y = self.pending
-            self.pending = None
-            self._process(stamp, y)
+            self.pending, pending = None, self.pending
+            self._process(*pending)
 
     def _on_measurement(self, data: bytes) -> None:
         try:
@@ -189,21 +189,21 @@ class ObserverNode(FlexNode):
             self.n_dropped += 1
             return
         y = np.array(m.position, dtype=float)
+        tau = float(m.effort[0]) if m.effort.shape[0] == 2 else math.nan
         if self.realtime and (wall_ns() - stamp) * 1e-9 > self.cfg.stale_after_s:
             self.n_stale += 1
             y = None
         if self.pending is not None:  # a newer measurement: stop waiting for the old one
             self.n_sync_miss += 1
-            old_stamp, old_y = self.pending
-            self.pending = None
-            self._process(old_stamp, old_y)
+            self.pending, pending = None, self.pending
+            self._process(*pending)
         need = self._needed_stamp()
         if not self.realtime and need is not None and need not in self.commands:
             self.n_sync_wait += 1
-            self.pending = (stamp, y)
+            self.pending = (stamp, y, tau)
             self.pending_deadline = time.monotonic() + self.cfg.sync_timeout_s
             return
-        self._process(stamp, y)
+        self._process(stamp, y, tau)
 
     def _needed_stamp(self) -> int | None:
         """Stamp of the command held over the period before the next measurement."""
@@ -218,15 +218,17 @@ class ObserverNode(FlexNode):
             self.cfg = upd
         if self.pending is not None and time.monotonic() > self.pending_deadline:
             self.n_sync_miss += 1
-            stamp, y = self.pending
-            self.pending = None
+            self.pending, pending = None, self.pending
             self.get_logger().warning(
                 f"no command stamped {self._needed_stamp()} ns within "
                 f"{self.cfg.sync_timeout_s:g} s: predicting with the newest one")
-            self._process(stamp, y)
+            self._process(*pending)
 
     # ------------------------------------------------------------------ step
-    def _process(self, stamp: int, y: np.ndarray | None) -> None:
+    def _process(self, stamp: int, y: np.ndarray | None, tau_plant: float = math.nan) -> None:
+        """One observer step on the measurement stamped ``stamp`` (``y`` None: predict only);
+        publish the estimate with ``tau_plant`` (the torque in force at the plant when it
+        measured) as the effort of its first joint."""
         need = self._needed_stamp()
         if need is not None:
             u = self.commands.get(need)
@@ -243,7 +245,9 @@ class ObserverNode(FlexNode):
             if self.observer.last_step_predict_only:
                 self.n_invalid += 1
         d = content.state_estimate(stamp, self.nominal, self.observer)
-        self.pub_est.publish(self.est_codec.encode(stamp, d["position"], d["velocity"]))
+        self._effort[0] = tau_plant
+        self.pub_est.publish(self.est_codec.encode(stamp, d["position"], d["velocity"],
+                                                   self._effort))
         self.step_time.add(time.perf_counter() - t0)
         self.stamps.append(stamp)
         self.n_meas += 1
@@ -268,12 +272,12 @@ class ObserverNode(FlexNode):
             "step_p99_us": st["p99"],
             "spectral_radius": float(self.observer.spectral_radius),
         }
-        age = None if self.last_rx is None else time.monotonic() - self.last_rx
-        values["measurement_age_s"] = math.nan if age is None else age
+        age, any_rx = self.input_age_s(self.last_rx)
+        values["measurement_age_s"] = age if any_rx else math.nan
         # lockstep measurements pause whenever the plant waits: staleness is a realtime notion
-        if self.realtime and self.n_meas and age is not None and age > max(
-                self.cfg.stale_after_s, 0.5):
-            return WARN, f"stale input: no measurement for {age:.2f} s", values
+        if self.realtime and age > max(self.cfg.stale_after_s, 0.5):
+            since = "" if any_rx else " (none since the start)"
+            return WARN, f"stale input: no measurement for {age:.2f} s{since}", values
         now = {k: values[k] for k in ("invalid_measurements", "stale_measurements",
                                       "refused_measurements", "dropped_out_of_order",
                                       "sync_misses", "invalid_commands")}
