@@ -54,10 +54,12 @@ def add_arguments(p) -> None:
                    help="realtime mode: SCHED_FIFO priority of the node threads (plant N+2, "
                         "controllers N+1, recorder N) where permitted; 0: normal scheduling "
                         "(default 20)")
+    from flexmpc_ros.ros.inject import CLI_CASES  # no rclpy there
+
     p.add_argument("--inject", default=None, metavar="CASE[@T_S]",
-                   help="realtime mode: inject a fault at T_S s of the run (kill-controller, "
-                        "kill-observer, stop-controller-200ms, garbage-commands; default time: "
-                        "a quarter of the run) and print what happened after the run")
+                   help=f"realtime mode: inject a fault at T_S s of the run ({', '.join(CLI_CASES)}"
+                        "; default time: a quarter of the run) and print what happened after "
+                        "the run")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(_parser=p)
 
