@@ -34,9 +34,9 @@ TOL = {
                                    # scheduling on a shared 2-core host: seen 0.83 to 0.99)
     "on_time_ratio_min": 0.7,      # on-time share after a stall / before it
     "min_stale_ticks": 10,         # recorded stale ticks in an outage (seen 72+)
-    # 4 kinds every ms (references: 10 ms) for 0.4 s: a loaded host's sender manages fewer
+    # 4-6 kinds every ms (references: 10 ms) for 0.4 s: a loaded host's sender manages fewer
     "garbage_min_sent": 8,
-    "garbage_min_refused": 1,      # refused garbage of 4 kinds sent for 0.4 s (seen: 4 to 196)
+    "garbage_min_refused": 1,      # refused garbage of a kind in 0.4 s (seen: 4 to 196)
     "garbage_max_zero_periods": 20,  # applied zeros: safe commands for late estimates
 }
 DT_S = 1e-3
@@ -296,6 +296,9 @@ def test_garbage_commands_refused_while_the_controller_keeps_control(stalled):
     # garbage (4 per ms beside the controller's command) a varying share reaches the checks
     kinds = ("non_finite", "wrong_size", "wrong_name", "malformed")
     assert sum(int(counts[f"refused_{k}"]) for k in kinds) >= TOL["garbage_min_refused"], counts
+    # valid commands stamped 10 s ahead and 10 s back
+    assert int(counts["refused_future"]) >= TOL["garbage_min_refused"], counts
+    assert int(counts["refused_stale"]) >= TOL["garbage_min_refused"], counts
     # the controller's commands were still applied beside the garbage (no NaN or zero from it)
     _torque_ok(run, ev)
     plant = _statuses(run, "plant", ev.t_fault_ns, ev.t_end_ns + 1_000_000_000)

@@ -246,8 +246,11 @@ class _Watcher:
             return (good.encode(stamp, [math.nan]), good.encode(stamp, [math.inf]),
                     bad_name.encode(stamp, [0.2]),
                     JointStateCodec(("crank", "elbow")).encode(stamp, [0.2, 0.2]))
+        ten_s = 10_000_000_000
         return (good.encode(stamp, None, None, [math.nan]), good.encode(stamp, None, None, []),
-                bad_name.encode(stamp, None, None, [1.0]), malformed)
+                bad_name.encode(stamp, None, None, [1.0]), malformed,
+                good.encode(stamp + ten_s, None, None, [1.0]),        # from the future
+                good.encode(stamp - ten_s, None, None, [1.0]))        # far in the past
 
     def send_garbage(self, duration_s: float, topic: str = T.TORQUE_COMMAND) -> int:
         """Invalid messages on ``topic`` for ``duration_s`` (commands and measurements every
@@ -668,7 +671,8 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
             rep["plant_counts"] = {k: v[k] for k in (
                 "watchdog_periods", "not_on_time_periods", "missed_commands", "late_commands",
                 "refused_non_finite", "refused_wrong_size", "refused_wrong_name",
-                "refused_malformed", "refused_stale", "refused_unknown_stamp", "overruns")
+                "refused_malformed", "refused_future", "refused_stale", "refused_unknown_stamp",
+                "overruns")
                 if k in v}
         out.append(rep)
     return out
