@@ -56,7 +56,7 @@ def _by_case(reports):
 
 BAD_INPUTS = [I.Fault("garbage-measurements", 1.0, 0.4), I.Fault("garbage-references", 1.8, 0.4),
               I.Fault("sensor-nan", 2.6, 0.2), I.Fault("solver-trouble", 3.2, 0.3),
-              I.Fault("bad-parameters", 4.0, 0.0)]
+              I.Fault("bad-parameters", 4.0, 0.0), I.Fault("retune", 4.3, 1.0)]
 PID_INPUTS = [I.Fault("garbage-measurements", 1.0, 0.4), I.Fault("sensor-nan", 1.8, 0.2)]
 
 
@@ -101,9 +101,10 @@ def stalled(tmp_path_factory):
 @pytest.fixture(scope="module")
 def bad_inputs(tmp_path_factory):
     """Realtime MPC run (SCHED_FIFO): garbage measurements and references beside the real
-    ones, a 0.2 s sensor dropout (NaN), 0.3 s of QPs stopped at one iteration, then invalid
-    parameter changes through the controller's parameter service."""
-    return _faulted_run(tmp_path_factory.mktemp("bad_inputs"), BAD_INPUTS, 5.0, 20,
+    ones, a 0.2 s sensor dropout (NaN), 0.3 s of QPs stopped at one iteration, invalid
+    parameter changes through the controller's parameter service, then valid ones (tighter
+    torque limits) and a reference step that shows them."""
+    return _faulted_run(tmp_path_factory.mktemp("bad_inputs"), BAD_INPUTS, 5.8, 20,
                         "plant finished")
 
 
@@ -448,3 +449,25 @@ def test_bad_parameters_are_refused_at_run_time_with_a_reason(bad_inputs):
     assert int(after[-1]["values"]["consecutive_failures"]) == 0
     _st, tau, _age = _window(run, ev.t_fault_ns, ev.t_end_ns + 300_000_000)
     assert tau.size and np.all(np.isfinite(tau))
+
+
+def test_valid_limit_changes_take_effect_at_the_next_step_without_a_glitch(bad_inputs):
+    """tau_max 1 N m and dtau_max 0.25 N m set at run time, then a 0.2 rad reference step: the
+    move reaches the new torque limit and stays within both, the crank gets there, and the
+    watchdog never acts (no command lost to the change)."""
+    inj, run, rep = bad_inputs
+    ev, r = _events(inj)["retune"], rep["retune"]
+    assert ev.error is None and ev.retuned, ev
+    tmax, dmax = I.RETUNE["mpc.tau_max_nm"], I.RETUNE["mpc.dtau_max_nm"]
+    st, tau, age = _window(run, ev.retuned["t_reference_ns"], ev.t_end_ns)
+    assert tau.size > 500 and np.all(np.isfinite(tau))
+    assert np.max(np.abs(tau)) <= tmax + 1e-9, np.max(np.abs(tau))
+    assert np.max(np.abs(tau)) >= 0.95 * tmax, np.max(np.abs(tau))   # the limit was in play
+    assert np.all(_rate_per_command(tau, age) <= dmax + TOL["dtau_slack_nm"])
+    assert abs(r["retune_q_error_rad"]) < 0.01, r                        # and it got there
+    assert r["retune_watchdog_periods"] <= TOL["garbage_max_zero_periods"], r
+    # the reference the controller reports is the new one
+    ctrl = _statuses(run, "controller", ev.retuned["t_reference_ns"] + 300_000_000,
+                     ev.t_end_ns, inj)
+    assert ctrl and all(float(s["values"]["q_ref_rad"]) == pytest.approx(
+        ev.retuned["q_ref_rad"]) for s in ctrl), ctrl

@@ -50,17 +50,20 @@ from ..recording import topics as T
 #: cases of ``flexmpc run --inject``
 CLI_CASES = ("kill-controller", "kill-observer", "stop-controller-200ms", "garbage-commands",
              "garbage-measurements", "garbage-references", "sensor-nan", "solver-trouble",
-             "bad-parameters")
+             "bad-parameters", "retune")
 CASES = CLI_CASES + ("kill-plant",)
 CASE_NODE = {"kill-controller": "controller", "kill-observer": "observer",
              "stop-controller-200ms": "controller", "garbage-commands": None,
              "garbage-measurements": None, "garbage-references": None,
              "sensor-nan": "plant", "solver-trouble": "controller", "bad-parameters": "controller",
-             "kill-plant": "plant"}
+             "retune": "controller", "kill-plant": "plant"}
 #: ``bad-parameters``: invalid changes of the MPC controller, each set (atomically) on its own
 BAD_PARAMETERS = ({"mpc.w_u10": -1.0}, {"mpc.hc": 80}, {"mpc.hp": 10}, {"mode": "lockstep"},
                   {"mpc.dtau_max_nm": math.nan}, {"mpc.w_q": "heavy"}, {"stale_after_s": -0.1},
                   {"mpc.q_min_rad": 1.0, "mpc.q_max_rad": 0.5})
+#: ``retune``: a valid run-time change of the MPC's limits, then a reference step to show it
+RETUNE = {"mpc.tau_max_nm": 1.0, "mpc.dtau_max_nm": 0.25}
+RETUNE_STEP_RAD = 0.2
 #: the garbage cases: topic, and the subscriptions the garbage publisher must have matched
 GARBAGE_TOPICS = {"garbage-commands": T.TORQUE_COMMAND, "garbage-measurements": T.MEASUREMENT,
                   "garbage-references": T.REFERENCE}
@@ -70,7 +73,8 @@ PARAMETER_FAULTS = {"sensor-nan": ("plant", {"sensor_fault": "nan_both"}),
                                                       "mpc.warm_start": False,
                                                       "mpc.eps_abs": 1e-15, "mpc.eps_rel": 0.0})}
 #: ``--inject`` durations other than 0.5 s
-DEFAULT_DOWN_S = {"stop-controller-200ms": 0.2, "sensor-nan": 0.2, "solver-trouble": 0.3}
+DEFAULT_DOWN_S = {"stop-controller-200ms": 0.2, "sensor-nan": 0.2, "solver-trouble": 0.3,
+                  "retune": 1.0}
 #: counters (node, /diagnostics key) whose change over a fault's window its report gives
 CASE_COUNTERS = {
     "garbage-commands": (),
@@ -396,6 +400,7 @@ class FaultEvent:
     cpu_fraction: dict[str, float] = field(default_factory=dict)
     statuses: dict[str, dict] = field(default_factory=dict)  # last status per node, at the end
     refusals: dict[str, str | None] = field(default_factory=dict)  # bad-parameters: reasons
+    retuned: dict = field(default_factory=dict)  # retune: values set, new reference, times
     error: str | None = None
 
 
@@ -491,6 +496,8 @@ class FaultInjector:
             if taken and ev.error is None:
                 ev.error = f"invalid values were taken: {taken}"
             return ev
+        if f.case == "retune":
+            return self._retune(f, procs, watcher, ev)
         if f.case in PARAMETER_FAULTS:
             node, values = PARAMETER_FAULTS[f.case]
             if node not in procs.procs:
@@ -551,6 +558,41 @@ class FaultInjector:
                 L.set_realtime_priority(_One(name, new), int(self.rt_priority))
         else:
             ev.error = f"the restarted {name} did not report within {self.ready_timeout_s:g} s"
+        return ev
+
+
+    @staticmethod
+    def _retune(f: Fault, procs, watcher: _Watcher, ev: FaultEvent) -> FaultEvent:
+        """Valid limits set at run time, then a reference step of RETUNE_STEP_RAD: the new
+        limits must bound the move; the old values are set again after ``down_s``."""
+        from .codec import JointStateCodec
+
+        if "controller" not in procs.procs:
+            ev.error = "no MPC controller in this graph"
+            return ev
+        with watcher.lock:
+            q_ref = [float(st["values"]["q_ref_rad"]) for _t, n, st in watcher.log
+                     if n == "controller" and "q_ref_rad" in st["values"]]
+        if not q_ref or not math.isfinite(q_ref[-1]):
+            ev.error = "the controller has reported no reference"
+            return ev
+        try:
+            old = watcher.get_parameters("controller", RETUNE)
+            ev.error = watcher.set_parameters("controller", RETUNE)
+            t_set = time.time_ns()
+            q_new = q_ref[-1] + RETUNE_STEP_RAD
+            watcher.pubs[T.REFERENCE].publish(
+                JointStateCodec(T.COMMAND_NAMES).encode(time.time_ns(), [q_new]))
+            ev.retuned = {"values": dict(RETUNE), "q_ref_rad": q_new, "t_set_ns": t_set,
+                          "t_reference_ns": time.time_ns()}
+            time.sleep(f.down_s)
+            ev.t_end_ns = time.time_ns()
+            back = watcher.set_parameters("controller", old)
+        except TimeoutError as exc:
+            ev.error = f"controller limits: {exc}"
+            return ev
+        if back is not None and ev.error is None:
+            ev.error = f"restoring {old}: {back}"
         return ev
 
 
@@ -626,6 +668,8 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
             rep["cpu_fraction"] = dict(ev.cpu_fraction)
         if ev.refusals:
             rep["refusals"] = dict(ev.refusals)
+        if ev.retuned:
+            rep.update(_retune_figures(run, ev, s, u, a, watchdog_s))
         # the last fault's window takes the plant's final status too (sent after its last tick)
         t1_diag = t1 if i + 1 < len(evs) else t1 + 2_000_000_000
         # recorded and as the injector received them (a busy recorder or node may miss or
@@ -678,6 +722,26 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
     return out
 
 
+def _retune_figures(run, ev: FaultEvent, s, u, a, watchdog_s: float) -> dict:
+    """``retune``: from the new reference to the fault's end, the largest applied torque and
+    step, the crank's final distance to the new reference, and the ticks the watchdog took."""
+    w = (s >= ev.retuned["t_reference_ns"]) & (s < ev.t_end_ns)
+    uw = u[w]
+    out = {"retune_limits": ", ".join(f"{k}={v:g}" for k, v in ev.retuned["values"].items()),
+           "retune_q_ref_rad": ev.retuned["q_ref_rad"]}
+    if uw.size:
+        out["retune_max_abs_tau_nm"] = float(np.max(np.abs(uw)))
+        out["retune_max_dtau_nm"] = float(np.max(np.abs(np.diff(uw)))) if uw.size > 1 else 0.0
+        out["retune_watchdog_periods"] = int(np.sum(~(a[w] <= watchdog_s + 1e-12)))
+    ps = run.joint(T.PLANT_STATE) if T.PLANT_STATE in run.topics else None
+    if ps is not None and len(ps):
+        before = ps.stamp_ns < ev.t_end_ns
+        if before.any():
+            k = int(np.argmax(np.where(before, ps.stamp_ns, -1)))
+            out["retune_q_error_rad"] = float(ps.position[k, 0] - ev.retuned["q_ref_rad"])
+    return out
+
+
 def format_report(reports: list[dict]) -> str:
     """The figures of :func:`fault_report` as text lines."""
     lines = []
@@ -687,7 +751,9 @@ def format_report(reports: list[dict]) -> str:
         for k in ("periods", "zero_torque_periods", "watchdog_periods", "max_command_age_s",
                   "first_watchdog_after_fault_s", "recovery_s", "on_time_fraction_after",
                   "dtau_at_resumption_nm", "max_dtau_after_recovery_nm",
-                  "garbage_sent", "garbage_subscribers"):
+                  "garbage_sent", "garbage_subscribers", "retune_limits", "retune_q_ref_rad",
+                  "retune_max_abs_tau_nm", "retune_max_dtau_nm", "retune_watchdog_periods",
+                  "retune_q_error_rad"):
             if r.get(k) is not None:
                 v = r[k]
                 lines.append(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
