@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-faults lint venv clean
+.PHONY: demo test test-faults fault-study lint venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,18 @@ test: $(STAMP)
 
 test-faults: $(STAMP)
 	$(BIN)/python -m pytest -q -m faults_live tests/test_ros_faults_live.py
+
+# every --inject case in one realtime MPC run (about 30 s); the figures go to out/fault-study.txt
+FAULT_STUDY := --inject kill-controller@1 --inject kill-observer@4.5 \
+	--inject stop-controller-200ms@8 --inject garbage-commands@9.2 \
+	--inject garbage-measurements@10.7 --inject garbage-references@12.2 \
+	--inject sensor-nan@13.7 --inject solver-trouble@14.9 --inject bad-parameters@16.2 \
+	--inject retune@17.2
+
+fault-study: $(STAMP)
+	mkdir -p out
+	$(BIN)/flexmpc run --mode realtime --duration 19.5 --step 0.1 $(FAULT_STUDY) \
+		--bag out/fault-study.mcap > out/fault-study.txt; s=$$?; cat out/fault-study.txt; exit $$s
 
 lint: $(STAMP)
 	$(BIN)/ruff check flexmpc_ros tests

@@ -306,29 +306,63 @@ def test_garbage_commands_refused_while_the_controller_keeps_control(stalled):
     assert any(s["level"] >= I.WARN and "refused" in s["message"] for s in plant), plant
 
 
+def _cli_blocks(out: str) -> dict[str, dict[str, str]]:
+    """``fault CASE at T s:`` blocks of ``flexmpc run --inject`` output: {case: {key: value}}."""
+    blocks: dict[str, dict[str, str]] = {}
+    cur = None
+    for ln in out.splitlines():
+        m = re.match(r"fault (\S+) at \d+\.\d+ s:$", ln)
+        if m:
+            cur = blocks.setdefault(m.group(1), {})
+        elif cur is not None and ln.startswith("  ") and ":" in ln:
+            k, _, v = ln.partition(":")
+            cur[k.strip()] = v.strip()
+        elif not ln.startswith("  "):
+            cur = None
+    return blocks
+
+
 def test_cli_inject_prints_the_figures(tmp_path):
+    """A two-fault study from the command line: the controller stopped 200 ms, then garbage
+    commands."""
     cli = subprocess.run(
         [sys.executable, "-m", "flexmpc_ros.cli", "run", "--mode", "realtime", "--duration",
-         "2.0", "--inject", "stop-controller-200ms@1.0", "--bag", str(tmp_path / "s.mcap")],
+         "3.0", "--inject", "stop-controller-200ms@1.0", "--inject", "garbage-commands@2.2",
+         "--bag", str(tmp_path / "s.mcap")],
         capture_output=True, text=True, timeout=120)
     assert cli.returncode == 0, cli.stderr
     out = cli.stdout
-    assert re.search(r"fault stop-controller-200ms at \d\.\d+ s:\n", out), out
-    fig = {ln.split(":")[0].strip(): ln.split(":")[1].strip() for ln in out.splitlines()
-           if ln.startswith("  ") and ":" in ln}
+    blocks = _cli_blocks(out)
+    assert list(blocks) == ["stop-controller-200ms", "garbage-commands"], out
+    fig = blocks["stop-controller-200ms"]
     assert int(fig["zero_torque_periods"]) >= TOL["stop_min_ticks"], out
     assert float(fig["max_command_age_s"]) >= TOL["stop_min_age_s"], out
     assert 0.0 <= float(fig["recovery_s"]) <= 1.0, out  # the 50 ms bound: the fixture test
     assert int(fig["plant watchdog_periods"]) >= TOL["stop_min_ticks"], out
-    assert "/diagnostics plant: worst ERROR (" in out and "watchdog" in out, out
+    assert "worst ERROR (" in fig["/diagnostics plant"] and "watchdog" in out, out
+    g = blocks["garbage-commands"]
+    assert int(g["garbage_sent"]) >= TOL["garbage_min_sent"], out
+    assert int(g["plant refused_future"]) >= 1 and int(g["plant refused_non_finite"]) >= 1, out
     # bad arguments: one line, status 2
-    bad = subprocess.run(
-        [sys.executable, "-m", "flexmpc_ros.cli", "run", "--mode", "realtime", "--inject",
-         "explode@1"], capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "CASE one of" in bad.stderr
-    bad = subprocess.run([sys.executable, "-m", "flexmpc_ros.cli", "run", "--inject",
-                          "kill-controller"], capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "--inject needs --mode realtime" in bad.stderr
+    for args, msg in ((["--mode", "realtime", "--inject", "explode@1"], "CASE one of"),
+                      (["--inject", "kill-controller"], "--inject needs --mode realtime"),
+                      (["--mode", "realtime", "--controller", "pid", "--inject", "retune"],
+                       "retune needs --controller mpc"),
+                      (["--mode", "realtime", "--duration", "8", "--inject", "kill-controller@1",
+                        "--inject", "garbage-commands@2"], "too close")):
+        bad = subprocess.run([sys.executable, "-m", "flexmpc_ros.cli", "run", *args],
+                             capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and msg in bad.stderr, (args, bad.stderr)
+
+
+def test_parse_injects_orders_and_spaces_the_faults():
+    fs = I.parse_injects(["garbage-commands@5", "kill-controller@1"], 10.0)
+    assert [(f.case, f.at_s) for f in fs] == [("kill-controller", 1.0), ("garbage-commands", 5.0)]
+    with pytest.raises(ValueError, match="at the earliest 4.5 s"):
+        I.parse_injects(["kill-controller@1", "garbage-commands@4"], 10.0)
+    with pytest.raises(ValueError, match="kill-observer needs --controller mpc"):
+        I.parse_injects(["kill-observer@1"], 10.0, controller="pid")
+    assert len(I.parse_injects(["sensor-nan@1", "garbage-measurements@2.2"], 4.0, "pid")) == 2
 
 
 # ---------------------------------------------------------------------- bad inputs

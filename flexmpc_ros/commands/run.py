@@ -56,10 +56,11 @@ def add_arguments(p) -> None:
                         "(default 20)")
     from flexmpc_ros.ros.inject import CLI_CASES  # no rclpy there
 
-    p.add_argument("--inject", default=None, metavar="CASE[@T_S]",
+    p.add_argument("--inject", default=None, metavar="CASE[@T_S]", action="append",
                    help=f"realtime mode: inject a fault at T_S s of the run ({', '.join(CLI_CASES)}"
                         "; default time: a quarter of the run) and print what happened after "
-                        "the run")
+                        "the run; repeat for a sequence (in time order, at least 1 s apart "
+                        "after the previous one's end)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(_parser=p)
 
@@ -93,13 +94,11 @@ def run(args) -> int:
 
         if args.mode != "realtime":
             parser.error("--inject needs --mode realtime")
-        if args.controller != "mpc" and "observer" in args.inject:
-            parser.error("--inject kill-observer needs --controller mpc")
         try:
-            fault = I.parse_inject(args.inject, scenario.duration_s)
+            faults = I.parse_injects(args.inject, scenario.duration_s, args.controller)
         except ValueError as exc:
             parser.error(str(exc))
-        injector = I.FaultInjector([fault], rt_priority=args.rt_priority)
+        injector = I.FaultInjector(faults, rt_priority=args.rt_priority)
 
     def on_term(signum, frame):
         raise KeyboardInterrupt

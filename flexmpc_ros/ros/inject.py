@@ -74,7 +74,7 @@ PARAMETER_FAULTS = {"sensor-nan": ("plant", {"sensor_fault": "nan_both"}),
                                                       "mpc.eps_abs": 1e-15, "mpc.eps_rel": 0.0})}
 #: ``--inject`` durations other than 0.5 s
 DEFAULT_DOWN_S = {"stop-controller-200ms": 0.2, "sensor-nan": 0.2, "solver-trouble": 0.3,
-                  "retune": 1.0}
+                  "retune": 1.0, "bad-parameters": 0.0}
 #: counters (node, /diagnostics key) whose change over a fault's window its report gives
 CASE_COUNTERS = {
     "garbage-commands": (),
@@ -141,6 +141,35 @@ def parse_inject(text: str, duration_s: float | None = None) -> Fault:
     if duration_s is not None and not (0.0 <= t < duration_s):
         raise ValueError(f"--inject time must be in [0, {duration_s:g}) s (the run), got {t:g}")
     return Fault(case, t, DEFAULT_DOWN_S.get(case, 0.5))
+
+
+#: cases that need the MPC graph (observer_node + controller_node)
+MPC_ONLY = ("kill-observer", "solver-trouble", "bad-parameters", "retune")
+#: time a fault must leave after its end before the next one (a restart takes about 1-2 s)
+GAP_AFTER_S = {"kill-controller": 3.0, "kill-observer": 3.0}
+
+
+def parse_injects(texts, duration_s: float | None = None, controller: str = "mpc") -> list[Fault]:
+    """Repeated ``--inject`` values as faults in time order.
+
+    Raises
+    ------
+    ValueError
+        A bad value (:func:`parse_inject`), a case the controller's graph has not, or faults too
+        close together: each starts at least 1 s (3 s after a kill and restart) after the
+        previous one's end.
+    """
+    faults = [parse_inject(t, duration_s) for t in texts]
+    for f in faults:
+        if controller != "mpc" and f.case in MPC_ONLY:
+            raise ValueError(f"--inject {f.case} needs --controller mpc")
+    faults.sort(key=lambda f: f.at_s)
+    for a, b in zip(faults, faults[1:], strict=False):
+        earliest = a.at_s + a.down_s + GAP_AFTER_S.get(a.case, 1.0)
+        if b.at_s < earliest - 1e-9:
+            raise ValueError(f"--inject {b.case}@{b.at_s:g} is too close to {a.case}@{a.at_s:g}:"
+                             f" at the earliest {earliest:g} s")
+    return faults
 
 
 # ---------------------------------------------------------------------- CPU
