@@ -273,6 +273,36 @@ def test_default_previous_torque_is_the_last_command():
     assert tau == pytest.approx(-1.9, abs=TOL["active_nm"]) and tau <= -1.9 + TOL["limit_nm"]
 
 
+def test_first_range_bounds_the_first_torque_in_the_qp_and_in_the_fallback():
+    """Two torques may be in force when this one is applied (our last command, late, or the
+    plant's): within dtau_max of both, the range (max - dtau, min + dtau)."""
+    ctrl = MpcController(toy_system(), toy_config(dtau_max_nm=0.1))
+    x = np.zeros(4)
+    # planned from 0.0 it would move +0.1; the range keeps it within 0.1 of -0.05 as well
+    res = ctrl.step(x, 0.5, u_prev_nm=0.0, first_range_nm=(-0.1, 0.05))
+    assert not res.fallback
+    assert res.tau_nm == pytest.approx(0.05, abs=TOL["active_nm"])
+    assert res.tau_nm <= 0.05 + TOL["limit_nm"]
+    # the QP itself had the range: its predicted plan starts there too
+    assert res.dtau_plan_nm[0] == pytest.approx(0.05, abs=TOL["active_nm"])
+    ctrl.reset(0.0)
+    res = ctrl.step(x, -0.5, u_prev_nm=0.0, first_range_nm=(-0.02, 0.3))
+    assert res.tau_nm == pytest.approx(-0.02, abs=TOL["active_nm"])
+    # a range that misses the limits around u_prev is ignored (and counted)
+    ctrl.reset(0.0)
+    res = ctrl.step(x, 0.5, u_prev_nm=0.0, first_range_nm=(1.0, 2.0))
+    assert res.tau_nm == pytest.approx(0.1, abs=TOL["active_nm"])
+    assert ctrl.n_first_range_ignored == 1
+    # the fallback (invalid input) clamps the shifted plan into the range too
+    ctrl.reset(0.0)
+    good = ctrl.step(x, 0.5)
+    fb = ctrl.step(np.full(4, np.nan), 0.5, first_range_nm=(good.tau_nm, good.tau_nm + 0.01))
+    assert fb.fallback and good.tau_nm <= fb.tau_nm <= good.tau_nm + 0.01 + TOL["limit_nm"]
+    for bad in ((0.2, 0.1), (math.nan, 0.1), (0.1,), "ab"):
+        with pytest.raises(ValueError, match="first_range_nm"):
+            ctrl.step(x, 0.5, first_range_nm=bad)
+
+
 # ---------------------------------------------------------------- soft constraints
 
 

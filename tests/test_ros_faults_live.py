@@ -41,6 +41,7 @@ TOL = {
 }
 DT_S = 1e-3
 WATCHDOG_S = 0.005     # the plant's default: five control periods
+STALE_AFTER_S = 0.005  # the controller's default age limit of an estimate
 DTAU_MAX_NM = 1.0      # MPC move limit of the run (the default 5 N m equals tau_max)
 FAULTS = [
     I.Fault("kill-controller", 0.5, 0.3),
@@ -127,13 +128,13 @@ def _window(run, t0_ns, t1_ns):
     return st[w], tau[w], age[w]
 
 
-def _assert_zero_from_trip(run, ev, restarted=False):
+def _assert_zero_from_trip(run, ev, restarted=False, in_flight_s=0.0):
     """From the fault to its end (``restarted``: to the restarted node's first applied command):
     every tick whose command is older than the watchdog time applies zero torque (the plant's
     ages count its own ticks), and after the watchdog's periods (plus slack for the commands in
-    flight) every tick is such a one. Counted in plant ticks, not in wall time: a kill -9 can
-    block the surviving processes' Fast DDS shared-memory transport, the plant's too, for up
-    to 2 s."""
+    flight, plus ``in_flight_s`` while inputs are still answered) every tick is such a one.
+    Counted in plant ticks, not in wall time: a kill -9 can block the surviving processes'
+    Fast DDS shared-memory transport, the plant's too, for up to 2 s."""
     st, tau, age = _window(run, ev.t_fault_ns, np.iinfo(np.int64).max if restarted
                            else ev.t_end_ns)
     stale = ~(age <= WATCHDOG_S + 1e-12)
@@ -143,7 +144,7 @@ def _assert_zero_from_trip(run, ev, restarted=False):
         tau, stale = tau[:back[0]], stale[:back[0]]
     assert stale.sum() >= TOL["min_stale_ticks"], (stale.sum(), stale.size)
     assert np.all(tau[stale] == 0.0), tau[stale][tau[stale] != 0.0]
-    k = int(round(WATCHDOG_S / DT_S)) + TOL["watchdog_slack_periods"]
+    k = int(round((WATCHDOG_S + in_flight_s) / DT_S)) + TOL["watchdog_slack_periods"]
     assert np.all(stale[k:]), np.flatnonzero(~stale[k:])[:10] + k
     return int(stale.sum())
 
@@ -237,8 +238,9 @@ def test_killed_observer_stale_estimates_zero_torque(faulted):
     inj, run, rep = faulted
     ev = _events(inj)["kill-observer"]
     # no estimates, no commands: the plant's watchdog holds zero torque until the restarted
-    # observer's estimates bring commands again
-    _assert_zero_from_trip(run, ev, restarted=True)
+    # observer's estimates bring commands again (the controller answers its last estimates
+    # until they are stale_after_s old)
+    _assert_zero_from_trip(run, ev, restarted=True, in_flight_s=STALE_AFTER_S)
     ctrl = _statuses(run, "controller", ev.t_fault_ns, ev.t_end_ns + 100_000_000, inj)
     assert any(s["level"] == I.WARN and "stale input" in s["message"]
                and T.STATE_ESTIMATE in s["message"] for s in ctrl), ctrl

@@ -188,9 +188,10 @@ def test_realtime_controller_answers_stale_estimates_with_the_safe_command(ctx):
 
 
 def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_command(ctx):
-    """The estimate relays the torque in force at the plant (effort of its first joint): when
-    that is more than dtau_max from the last command (the watchdog's zero), the plan starts
-    from it, so the applied torque moves within dtau_max; otherwise from the last command."""
+    """The estimate relays the torque in force at the plant (effort of its first joint): the
+    plan starts from it, and while our last command differs (late, skipped, or the watchdog's
+    zero in force) the next torque is within dtau_max of both, whichever is in force when it
+    arrives; more than 2 dtau_max apart (no such torque): within dtau_max of the plant's."""
     from flexmpc_ros.ros.controller_node import MpcNode
 
     node = MpcNode(context=ctx, start_parameter_services=False, parameter_overrides=[
@@ -219,20 +220,23 @@ def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_comma
         t4 = estimate(0.0)                                     # the watchdog's zero at the plant
         assert 0.0 < t4 <= 1.0 + 1e-9, t4                      # from 0, not from taus[-1]
         assert node.n_plant_torque_plans == 1
-        t5 = estimate(0.5 * t4)            # behind, but within dtau_max: from t4 again
-        assert abs(t5 - t4) <= 1.0 + 1e-9 and node.n_plant_torque_plans == 1, (t4, t5)
+        t5 = estimate(0.5 * t4)            # behind: t4 may still come; within 1 of both
+        assert abs(t5 - t4) <= 1.0 + 1e-9 and abs(t5 - 0.5 * t4) <= 1.0 + 1e-9, (t4, t5)
+        assert t5 > t4 - 1e-9 and node.n_plant_torque_plans == 2   # still driving up
         t6 = estimate(math.nan)                                # no torque relayed: as before
-        assert abs(t6 - t5) <= 1.0 + 1e-9 and node.n_plant_torque_plans == 1
+        assert abs(t6 - t5) <= 1.0 + 1e-9 and node.n_plant_torque_plans == 2
         for _ in range(2):
             t6 = estimate(t6)
-        assert t6 > 2.0, t6
+        assert t6 > 2.0 and node.n_plant_torque_plans == 2, t6
         # a stale estimate gets the safe zero; it answers an old stamp, the plant keeps t6
         node._on_input(est_codec.encode(time.time_ns() - 50_000_000, msg["position"],
                                         msg["velocity"], np.zeros(len(names))))
         assert cmds[-1].effort[0] == 0.0 and node.n_stale == 1
         t7 = estimate(t6)
         assert t7 > 1.0 and abs(t7 - t6) <= 1.0 + 1e-9, (t6, t7)        # from t6, not from 0
-        assert node.n_plant_torque_plans == 2
+        assert node.n_plant_torque_plans == 3
+        t8 = estimate(t6)                                      # t7 late: within 1 of t6 and t7
+        assert abs(t8 - t6) <= 1.0 + 1e-9 and abs(t8 - t7) <= 1.0 + 1e-9, (t6, t7, t8)
     finally:
         node.destroy_node()
 

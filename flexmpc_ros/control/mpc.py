@@ -1005,7 +1005,8 @@ class MpcController:
         self._solver.update_settings(**osqp_settings)
 
     # ------------------------------------------------------------------ step
-    def step(self, x_hat, q_ref_rad, u_prev_nm: float | None = None) -> MpcResult:
+    def step(self, x_hat, q_ref_rad, u_prev_nm: float | None = None,
+             first_range_nm: tuple[float, float] | None = None) -> MpcResult:
         """Compute the torque for this period.
 
         Parameters
@@ -1017,6 +1018,11 @@ class MpcController:
         u_prev_nm : float, optional
             Torque applied in the previous period :math:`\\tau(k-1)` [N m]; default the torque
             this controller returned last.
+        first_range_nm : (float, float), optional
+            A range ``(lo, hi)`` [N m] this period's torque must also lie in, e.g. within
+            ``dtau_max_nm`` of each torque that may still be in force when it is applied (a
+            realtime loop whose last command may or may not have been applied yet). Ignored
+            when it does not meet the usual limits around ``u_prev_nm``.
 
         Returns
         -------
@@ -1025,7 +1031,8 @@ class MpcController:
         Raises
         ------
         ValueError
-            ``x_hat`` of the wrong size, or a non-scalar reference or previous torque.
+            ``x_hat`` of the wrong size, a non-scalar reference or previous torque, or a
+        ``first_range_nm`` that is not two finite numbers with ``lo <= hi``.
 
         Notes
         -----
@@ -1054,12 +1061,25 @@ class MpcController:
             if type(u_prev_nm) is not float and np.ndim(u_prev_nm) != 0:
                 raise ValueError(f"u_prev_nm must be a scalar, got shape {np.shape(u_prev_nm)}")
             u_prev = float(u_prev_nm)
+        rng = None
+        if first_range_nm is not None:
+            try:
+                a_lo, a_hi = (float(v) for v in first_range_nm)
+            except (TypeError, ValueError):
+                raise ValueError(f"first_range_nm must be (lo, hi), got {first_range_nm!r}") \
+                    from None
+            if not (math.isfinite(a_lo) and math.isfinite(a_hi) and a_lo <= a_hi):
+                raise ValueError(f"first_range_nm must be finite with lo <= hi, got "
+                                 f"{first_range_nm!r}")
+            rng = (a_lo, a_hi)
         self.n_steps += 1
         if not (math.isfinite(r) and math.isfinite(u_prev) and math.isfinite(x.sum())):
             self.n_invalid_inputs += 1
             if not math.isfinite(u_prev):
                 u_prev = self._u_last
-            return self._fallback(u_prev, "invalid input", 0, 0.0, False)
+            return self._fallback(u_prev, "invalid input", 0, 0.0, False,
+                                  self._usable_range(u_prev, rng))
+        rng = self._usable_range(u_prev, rng)
 
         hc = self._hc
         z = self._z
@@ -1077,8 +1097,11 @@ class MpcController:
         up[:h2] = ub
         # first move: if tau_prev is further than dtau_max outside the limits, let it return
         # straight to the nearest limit (the box row of dtau_0 widens)
-        lo[hc] = self._E_box0 * (min(-dmax, tmax - u_prev) - self._m0 * u_prev)
-        up[hc] = self._E_box0 * (max(dmax, -tmax - u_prev) - self._m0 * u_prev)
+        d_lo, d_hi = min(-dmax, tmax - u_prev), max(dmax, -tmax - u_prev)
+        if rng is not None:
+            d_lo, d_hi = max(d_lo, rng[0] - u_prev), min(d_hi, rng[1] - u_prev)
+        lo[hc] = self._E_box0 * (d_lo - self._m0 * u_prev)
+        up[hc] = self._E_box0 * (d_hi - self._m0 * u_prev)
         k0 = self._soft0
         if k0 < self._m:
             fs = self._FsE @ z[: nx + 1]
@@ -1107,7 +1130,7 @@ class MpcController:
                 status = f"update rejected (OSQP error {err})"
             if not finite:
                 self._solver.warm_start(x=np.zeros(self._nv), y=np.zeros(self._m))
-            return self._fallback(u_prev, status, iters, solve_time, True)
+            return self._fallback(u_prev, status, iters, solve_time, True, rng)
 
         v = sol[:hc]
         z[nx + 1: nx + 1 + hc] = v
@@ -1116,11 +1139,7 @@ class MpcController:
             du[0] -= u_prev
         du.flags.writeable = False                    # shared by the result and the plan
         # the solver's tolerance may leave a limit violated by ~eps: clamp to both
-        lo_t, hi_t = u_prev - dmax, u_prev + dmax
-        lo_t = -tmax if lo_t < -tmax else lo_t
-        hi_t = tmax if hi_t > tmax else hi_t
-        if lo_t > hi_t:                               # tau_prev far outside: nearest limit
-            lo_t, hi_t = -tmax, tmax
+        lo_t, hi_t = self._first_limits(u_prev, rng)
         tau = u_prev + float(du[0])
         tau = lo_t if tau < lo_t else (hi_t if tau > hi_t else tau)
         self._plan = du
@@ -1134,8 +1153,31 @@ class MpcController:
         return MpcResult(tau, y_pred.reshape(self._hp, self._np), du, status, iters,
                          solve_time, False, smax, sq, su, False)
 
+    def _first_limits(self, u_prev: float, rng: tuple[float, float] | None = None):
+        """Range of this period's torque: within dtau_max of ``u_prev`` and tau_max (the
+        nearest limit if ``u_prev`` is far outside), and within ``rng`` if given."""
+        tmax, dmax = self._tau_max, self._dtau_max
+        lo_t, hi_t = max(u_prev - dmax, -tmax), min(u_prev + dmax, tmax)
+        if lo_t > hi_t:                               # tau_prev far outside: nearest limit
+            lo_t, hi_t = -tmax, tmax
+        if rng is not None:
+            lo_t, hi_t = max(lo_t, rng[0]), min(hi_t, rng[1])
+        return lo_t, hi_t
+
+    def _usable_range(self, u_prev: float, rng):
+        """``rng`` if it meets the usual limits of the first torque around ``u_prev``."""
+        if rng is None or not math.isfinite(u_prev):
+            return None
+        lo_t, hi_t = self._first_limits(u_prev, rng)
+        if lo_t <= hi_t:
+            return rng
+        self.n_first_range_ignored += 1
+        return None
+
+    n_first_range_ignored: int = 0
+
     def _fallback(self, u_prev: float, status: str, iters: int, solve_time: float,
-                  predict: bool) -> MpcResult:
+                  predict: bool, rng: tuple[float, float] | None = None) -> MpcResult:
         """Apply the next move of the last successful plan (or ramp to 0 after a safe stop)."""
         cfg = self._cfg
         self.n_fallbacks += 1
@@ -1153,6 +1195,8 @@ class MpcController:
         else:
             tau = u_prev + min(max(float(shifted[0]), -dmax), dmax)
         tau = min(max(tau, -tmax), tmax)
+        if rng is not None:
+            tau = min(max(tau, rng[0]), rng[1])
         self._u_last = tau
         if predict:
             s = self._z[: self._ns]

@@ -22,13 +22,15 @@ Bad input and solver trouble:
 - no reference yet: in ``lockstep`` the estimate waits for it (``reference_timeout_s``, then
   the safe command); in ``realtime`` the safe command is sent and the node reports WARN.
 
-Resuming (``realtime``): the MPC's move limit must act on the torque the plant applies, not
-only on the commands sent. The estimate carries, as the effort of its first joint, the torque
-the plant had in force when it measured (the observer relays it from the measurement). If that
-differs from the last command by more than ``dtau_max_nm`` (the plant's watchdog applied zero
-while the answers came too late: a restarted observer or controller is slow at first; a safe
-command answered a stamp older than the plant's command and was not applied), or after a gap in
-the estimates, the next plan starts from the plant's torque (from zero if none is reported).
+Move limit in ``realtime``: ``dtau_max_nm`` must bound the steps of the torque the plant
+applies, not only of the commands sent. The estimate carries, as the effort of its first joint,
+the torque the plant had in force when it measured (the observer relays it from the
+measurement): the plan starts from it. When it is not our last command (that one came late and
+may still be applied before this answer, or was skipped, or the watchdog applied zero), the
+next torque is kept within ``dtau_max_nm`` of both (``MpcController.step``'s
+``first_range_nm``), so that whichever of them is in force when it arrives, the step is within
+the limit. After a gap in the estimates only the plant's torque counts (zero if none is
+reported).
 """
 from __future__ import annotations
 
@@ -298,25 +300,28 @@ class MpcNode(ControllerBase):
         x = state_from_estimate(m.position, m.velocity, self.n_elastic)
         t0 = time.perf_counter()
         u_prev = self.last_cmd if self.safe_sent else None
+        first_range = None
         now = wall_ns()
         if self.realtime:
-            # the torque in force at the plant when it measured (relayed by the observer).
-            # After an input gap the plant's watchdog has been applying zero torque, or a safe
-            # command (answering an old stamp) or our answers came too late to be applied: if
-            # the plant's torque is not about our last command, the move limit acts on it
+            # the torque in force at the plant when it measured (relayed by the observer), and
+            # our last command, which may still be applied before this answer: the next torque
+            # must be within dtau_max of both. After a gap only the plant's torque counts (our
+            # last command is too old to be applied); none reported: the watchdog's zero
             gap = (self._last_input_ns is not None
                    and (now - self._last_input_ns) * 1e-9 > self.cfg.stale_after_s)
             tau_plant = float(m.effort[0]) if m.effort.shape[0] else math.nan
             dmax = self.mpc.config.dtau_max_nm
-            if math.isfinite(tau_plant) and (
-                    gap or abs(tau_plant - self.last_cmd) > dmax + 1e-9):
+            if math.isfinite(tau_plant):
                 u_prev = tau_plant
-                self.n_plant_torque_plans += 1
+                if abs(tau_plant - self.last_cmd) > 1e-9:
+                    self.n_plant_torque_plans += 1
+                    if not gap and abs(tau_plant - self.last_cmd) <= 2 * dmax:
+                        lo, hi = sorted((tau_plant, self.last_cmd))
+                        first_range = (hi - dmax, lo + dmax)
             elif gap:
-                u_prev = 0.0  # no torque reported: the watchdog's
+                u_prev = 0.0
             self.n_resumes += int(gap)
-        self._last_input_ns = now
-        res = self.mpc.step(x, q_ref, u_prev)
+        res = self.mpc.step(x, q_ref, u_prev, first_range)
         self.safe_sent = False
         self._publish(stamp, res.tau_nm)
         self.step_time.add(time.perf_counter() - t0)
