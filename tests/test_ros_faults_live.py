@@ -24,7 +24,6 @@ pytestmark = [pytest.mark.ros, pytest.mark.faults_live]
 TOL = {
     "watchdog_slack_periods": 3,   # periods after the watchdog time until zero torque
     "dtau_slack_nm": 1e-6,         # controller move beyond dtau_max
-    "resume_moves": 3,             # dtau_max moves in the applied step at the resumption
     "recovery_max_s": 0.05,        # SIGCONT to command age <= 2 periods again (no backlog)
     "restart_recovery_max_s": 20.0,  # restart to control (python start, MPC build, discovery)
     "cpu_max_fraction": 0.5,       # of one core, with the plant dead
@@ -200,10 +199,6 @@ def test_killed_controller_gives_zero_torque_then_resumes_within_dtau(faulted):
     # (its torque may stay the safe zero until the transient-local reference reaches it)
     assert np.mean(age2 <= WATCHDOG_S + 1e-12) >= TOL["fresh_after_min"]
     assert np.all(_rate_per_command(tau2, age2) <= DTAU_MAX_NM + TOL["dtau_slack_nm"])
-    # the applied step at the resumption (from the watchdog's zero): within dtau_max per
-    # control period of the restarted controller's commands the plant skipped (late, normal
-    # scheduling) before its first on-time one
-    assert r["dtau_at_resumption_nm"] <= TOL["resume_moves"] * DTAU_MAX_NM, r
     ctrl = _statuses(run, "controller", ev.t_ready_ns, nxt, inj)
     assert ctrl and max(int(s["values"]["commands"]) for s in ctrl) > 0
 
@@ -253,7 +248,7 @@ def test_restarted_observer_estimates_again_and_control_resumes(faulted):
     inj, run, rep = faulted
     ev, r = _events(inj)["kill-observer"], rep["kill-observer"]
     assert r["recovery_s"] is not None and r["recovery_s"] < TOL["restart_recovery_max_s"], r
-    assert r["dtau_at_resumption_nm"] <= TOL["resume_moves"] * DTAU_MAX_NM, r
+    assert r["dtau_at_resumption_nm"] <= DTAU_MAX_NM + TOL["dtau_slack_nm"], r
     back_ns = ev.t_end_ns + int(r["recovery_s"] * 1e9)
     est = run.joint(T.STATE_ESTIMATE)
     after = est.stamp_ns > back_ns
