@@ -3,7 +3,9 @@ and restarted, the controller stopped for 200 ms, the observer killed and restar
 killed; and ``flexmpc run --inject``. Asserted on the recording and on /diagnostics."""
 from __future__ import annotations
 
+import os
 import re
+import stat
 import subprocess
 import sys
 from dataclasses import replace
@@ -502,3 +504,45 @@ def test_valid_limit_changes_take_effect_at_the_next_step_without_a_glitch(bad_i
                      ev.t_end_ns, inj)
     assert ctrl and all(float(s["values"]["q_ref_rad"]) == pytest.approx(
         ev.retuned["q_ref_rad"]) for s in ctrl), ctrl
+
+
+# ---------------------------------------------------------------------- recorder: disk full
+def test_disk_full_recorder_says_so_exits_nonzero_and_the_loop_runs_on(tmp_path):
+    """The recording may grow by 64 kB more (RLIMIT_FSIZE of the recorder process, as a full
+    disk): the recorder reports ERROR and exits 1, the control loop (PID graph) runs to its
+    end, the run then fails naming the recorder, and the file reads back up to the failure."""
+    sc = Scenario(controller="pid", duration_s=2.5)
+    inj = I.FaultInjector([I.Fault("disk-full", 1.0, 0.0)], rt_priority=20)
+    with pytest.raises(L.LaunchError, match="recorder exited with status 1") as info:
+        L.run_graph(sc, mode="realtime", bag=tmp_path / "full.mcap", on_started=inj,
+                    rt_priority=20, log_dir=tmp_path / "logs")
+    exc = info.value
+    assert "File too large" in str(exc), str(exc)
+    ev = _events(inj)["disk-full"]
+    assert ev.error is None and ev.recorder_exit == 1, ev
+    # the plant ran every period of the run under control (the watchdog: start-up and host
+    # jitter, seen 0 to 155 periods)
+    ps = exc.plant_status
+    assert ps is not None and ps["state"] == "finished" and int(ps["steps"]) == 2500, ps
+    assert int(ps["watchdog_periods"]) <= 250, ps
+    # the recorder said why on /diagnostics
+    rec = [st for _t, n, st in inj.diagnostics if n == "recorder" and st["level"] == I.ERROR]
+    assert rec and "cannot write" in rec[0]["message"], rec
+    # the file: readable up to the recorder's last flush, which was after the fault
+    run = read_run(tmp_path / "full.mcap")
+    assert run.truncated
+    ap = run.joint(T.APPLIED_COMMAND)
+    assert len(ap) >= 500 and ap.stamp_ns.max() >= ev.t_fault_ns, (len(ap), ev)
+
+
+def test_recording_path_checks_leave_devices_alone(tmp_path):
+    """A directory is refused before anything starts; a device (such as /dev/full) would be
+    opened as it is, never unlinked (the launcher removes only an old regular file)."""
+    with pytest.raises(L.LaunchError, match="is a directory"):
+        L.run_graph(Scenario(controller="pid", duration_s=0.1), mode="realtime", bag=tmp_path)
+    full = "/dev/full"
+    if os.path.exists(full) and stat.S_ISCHR(os.stat(full).st_mode):
+        with pytest.raises(L.LaunchError, match="No space left on device"):
+            L.run_graph(Scenario(controller="pid", duration_s=0.5), mode="realtime", bag=full,
+                        log_dir=tmp_path / "logs")
+        assert stat.S_ISCHR(os.stat(full).st_mode)   # still the device

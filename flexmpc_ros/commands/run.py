@@ -112,6 +112,8 @@ def run(args) -> int:
         )
     except L.LaunchError as exc:
         print(f"flexmpc run: error: {exc}", file=sys.stderr)
+        if exc.plant_status is not None and injector is not None:
+            _report_partial(exc.plant_status, injector, bag)
         return 1
     except KeyboardInterrupt:
         print("flexmpc run: interrupted; all nodes stopped", file=sys.stderr)
@@ -172,3 +174,21 @@ def run(args) -> int:
         print(I.format_report(fault_reports))
     print(f"recorded to {res.bag}")
     return status_code
+
+
+def _report_partial(plant_status: dict, injector, bag) -> None:
+    """The run went through but the recorder failed (``--inject disk-full``): what the plant
+    did, and the fault figures from what the recording holds up to its last flush."""
+    from flexmpc_ros.recording.reader import read_run
+    from flexmpc_ros.ros import inject as I
+
+    print(f"the control loop ran to its end without the recorder: plant {plant_status.get('state')}"
+          f", {plant_status.get('steps')} periods, {plant_status.get('watchdog_periods')} "
+          "watchdog periods")
+    try:
+        run = read_run(bag)
+    except Exception as exc:  # noqa: BLE001 - a report, not the run's outcome
+        print(f"recording {bag} unreadable: {exc}")
+        return
+    print(I.format_report(I.fault_report(run, injector)))
+    print(f"recorded to {bag} (up to the recorder's last flush; truncated: {run.truncated})")

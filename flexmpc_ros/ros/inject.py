@@ -50,13 +50,13 @@ from ..recording import topics as T
 #: cases of ``flexmpc run --inject``
 CLI_CASES = ("kill-controller", "kill-observer", "stop-controller-200ms", "garbage-commands",
              "garbage-measurements", "garbage-references", "sensor-nan", "solver-trouble",
-             "bad-parameters", "retune")
+             "bad-parameters", "retune", "disk-full")
 CASES = CLI_CASES + ("kill-plant",)
 CASE_NODE = {"kill-controller": "controller", "kill-observer": "observer",
              "stop-controller-200ms": "controller", "garbage-commands": None,
              "garbage-measurements": None, "garbage-references": None,
              "sensor-nan": "plant", "solver-trouble": "controller", "bad-parameters": "controller",
-             "retune": "controller", "kill-plant": "plant"}
+             "retune": "controller", "disk-full": "recorder", "kill-plant": "plant"}
 #: ``bad-parameters``: invalid changes of the MPC controller, each set (atomically) on its own
 BAD_PARAMETERS = ({"mpc.w_u10": -1.0}, {"mpc.hc": 80}, {"mpc.hp": 10}, {"mode": "lockstep"},
                   {"mpc.dtau_max_nm": math.nan}, {"mpc.w_q": "heavy"}, {"stale_after_s": -0.1},
@@ -64,6 +64,8 @@ BAD_PARAMETERS = ({"mpc.w_u10": -1.0}, {"mpc.hc": 80}, {"mpc.hp": 10}, {"mode": 
 #: ``retune``: a valid run-time change of the MPC's limits, then a reference step to show it
 RETUNE = {"mpc.tau_max_nm": 1.0, "mpc.dtau_max_nm": 0.25}
 RETUNE_STEP_RAD = 0.2
+#: ``disk-full``: what the recording may still grow by (RLIMIT_FSIZE of the recorder process)
+DISK_FULL_MARGIN_BYTES = 64 * 1024
 #: the garbage cases: topic, and the subscriptions the garbage publisher must have matched
 GARBAGE_TOPICS = {"garbage-commands": T.TORQUE_COMMAND, "garbage-measurements": T.MEASUREMENT,
                   "garbage-references": T.REFERENCE}
@@ -74,7 +76,7 @@ PARAMETER_FAULTS = {"sensor-nan": ("plant", {"sensor_fault": "nan_both"}),
                                                       "mpc.eps_abs": 1e-15, "mpc.eps_rel": 0.0})}
 #: ``--inject`` durations other than 0.5 s
 DEFAULT_DOWN_S = {"stop-controller-200ms": 0.2, "sensor-nan": 0.2, "solver-trouble": 0.3,
-                  "retune": 1.0, "bad-parameters": 0.0}
+                  "retune": 1.0, "bad-parameters": 0.0, "disk-full": 0.0}
 #: counters (node, /diagnostics key) whose change over a fault's window its report gives
 CASE_COUNTERS = {
     "garbage-commands": (),
@@ -387,6 +389,14 @@ class _Slot:
 
 
 # ---------------------------------------------------------------------- injector
+def _wait_exit(proc, timeout_s: float) -> bool:
+    """Wait up to ``timeout_s`` for ``proc`` to exit; whether it did."""
+    deadline = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return proc.poll() is not None
+
+
 def _in_thread(fn, priority: int | None):
     """``fn()`` in a new thread running SCHED_FIFO at ``priority`` (unchanged if None, 0 or not
     permitted), so that the threads it creates inherit that policy; returns its result."""
@@ -430,6 +440,7 @@ class FaultEvent:
     statuses: dict[str, dict] = field(default_factory=dict)  # last status per node, at the end
     refusals: dict[str, str | None] = field(default_factory=dict)  # bad-parameters: reasons
     retuned: dict = field(default_factory=dict)  # retune: values set, new reference, times
+    recorder_exit: int | None = None  # disk-full: the recorder's exit status
     error: str | None = None
 
 
@@ -527,6 +538,8 @@ class FaultInjector:
             return ev
         if f.case == "retune":
             return self._retune(f, procs, watcher, ev)
+        if f.case == "disk-full":
+            return self._disk_full(procs, watcher, ev)
         if f.case in PARAMETER_FAULTS:
             node, values = PARAMETER_FAULTS[f.case]
             if node not in procs.procs:
@@ -589,6 +602,42 @@ class FaultInjector:
             ev.error = f"the restarted {name} did not report within {self.ready_timeout_s:g} s"
         return ev
 
+
+    @staticmethod
+    def _disk_full(procs, watcher: _Watcher, ev: FaultEvent) -> FaultEvent:
+        """The recording's file may grow by DISK_FULL_MARGIN_BYTES more, as on a disk about to
+        be full (RLIMIT_FSIZE of the recorder process: its next writes fail with EFBIG, as
+        they would with ENOSPC); the recorder must say so and exit nonzero while the rest of
+        the graph runs on."""
+        import resource
+
+        rec = procs.procs.get("recorder")
+        if rec is None or rec.poll() is not None:
+            ev.error = "no running recorder"
+            return ev
+        path = getattr(procs, "bag", None)
+        if path is None:
+            ev.error = "the run names no recording path"
+            return ev
+        try:
+            size = os.path.getsize(path)
+            _soft, hard = resource.prlimit(rec.pid, resource.RLIMIT_FSIZE)
+            limit = size + DISK_FULL_MARGIN_BYTES
+            if hard != resource.RLIM_INFINITY:
+                limit = min(limit, hard)
+            resource.prlimit(rec.pid, resource.RLIMIT_FSIZE, (limit, hard))
+        except OSError as exc:
+            ev.error = f"cannot limit the recorder's file size: {exc}"
+            return ev
+        t0 = time.monotonic()
+        _wait_exit(rec, 10.0)
+        ev.t_end_ns = time.time_ns()
+        ev.recorder_exit = rec.poll()
+        if ev.recorder_exit is None:
+            ev.error = f"the recorder still runs {time.monotonic() - t0:.1f} s after its limit"
+        with watcher.lock:
+            ev.statuses = {n: st for _t, n, st in watcher.log}
+        return ev
 
     @staticmethod
     def _retune(f: Fault, procs, watcher: _Watcher, ev: FaultEvent) -> FaultEvent:
@@ -699,6 +748,9 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
             rep["refusals"] = dict(ev.refusals)
         if ev.retuned:
             rep.update(_retune_figures(run, ev, s, u, a, watchdog_s))
+        if ev.recorder_exit is not None:
+            rep["recorder_exit"] = ev.recorder_exit
+            rep["recorder_exit_after_s"] = (ev.t_end_ns - ev.t_fault_ns) * 1e-9
         # the last fault's window takes the plant's final status too (sent after its last tick)
         t1_diag = t1 if i + 1 < len(evs) else t1 + 2_000_000_000
         # recorded and as the injector received them (a busy recorder or node may miss or
@@ -782,7 +834,7 @@ def format_report(reports: list[dict]) -> str:
                   "dtau_at_resumption_nm", "max_dtau_after_recovery_nm",
                   "garbage_sent", "garbage_subscribers", "retune_limits", "retune_q_ref_rad",
                   "retune_max_abs_tau_nm", "retune_max_dtau_nm", "retune_watchdog_periods",
-                  "retune_q_error_rad"):
+                  "retune_q_error_rad", "recorder_exit", "recorder_exit_after_s"):
             if r.get(k) is not None:
                 v = r[k]
                 lines.append(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")

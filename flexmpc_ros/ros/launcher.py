@@ -60,7 +60,12 @@ MODULES = {n: f"flexmpc_ros.ros.{n}_node" for n in NODES}
 
 
 class LaunchError(RuntimeError):
-    """The graph could not be started, connected, run or stopped as it should."""
+    """The graph could not be started, connected, run or stopped as it should.
+
+    ``plant_status``: the plant's last status values when the run itself went through (a
+    recorder that failed during the run: the control loop ran to its end without it)."""
+
+    plant_status: dict | None = None
 
 
 # ---------------------------------------------------------------------- domain lease
@@ -260,6 +265,7 @@ class ProcessSet:
         self.log_dir = Path(log_dir)
         self.env = dict(env)
         self.procs: dict[str, NodeProcess] = {}
+        self.bag: Path | None = None  # the recording the recorder writes (run_graph)
 
     def start(self, name: str, argv: list[str]) -> NodeProcess:
         out = self.log_dir / f"{name}.stdout.log"
@@ -736,8 +742,11 @@ def run_graph(
         scenario = replace(scenario, pid=realtime_pid_config())
     bag = Path(bag).resolve()
     bag.parent.mkdir(parents=True, exist_ok=True)
-    if bag.exists():
-        bag.unlink()
+    if bag.is_dir():
+        raise LaunchError(f"recording path {bag} is a directory")
+    if bag.is_file() or bag.is_symlink():
+        bag.unlink()  # an old recording must not pass for this run's if the recorder fails
+    # (anything else, e.g. a device such as /dev/full, is opened for writing as it is)
     metadata = dict(scenario.describe())
     metadata.update({"mode": mode, "transport": "ros2"})
     if extra_metadata:
@@ -750,6 +759,7 @@ def run_graph(
     logs.mkdir(parents=True, exist_ok=True)
     lease = lease_domain(domain_id)
     procs = ProcessSet(logs, child_env(lease.domain_id, discovery))
+    procs.bag = bag
     launcher = None
     ok = False
     try:
@@ -791,13 +801,21 @@ def run_graph(
         if on_started is not None:
             on_started(procs)
 
-        # ---- run until the plant exits
+        # ---- run until the plant exits. A recorder that fails (disk full, write error) does
+        # not stop the control loop: it is reported after the run
         plant = procs.procs["plant"]
+        recorder_failed = False
         while plant.poll() is None:
             launcher.spin(0.1)
-            others = [p for p in procs.exited() if p.name != "plant"]
+            others = [p for p in procs.exited() if p.name not in ("plant", "recorder")]
             if others:
                 _check_alive(procs, "during the run", only=[p.name for p in others])
+            rec = procs.procs.get("recorder")
+            if not recorder_failed and rec is not None and rec.poll() is not None:
+                recorder_failed = True
+                print(f"flexmpc: the recorder exited with status {rec.poll()} during the run "
+                      f"(the graph keeps running):\n{rec.stderr_tail()}", file=sys.stderr,
+                      flush=True)
             if time.monotonic() - t_run > run_timeout_s:
                 raise LaunchError(
                     f"plant did not finish within {run_timeout_s:g} s; logs in {logs}")
@@ -818,9 +836,11 @@ def run_graph(
         codes.update(procs.stop(["recorder"], grace_s=10.0))
         codes["plant"] = 0 if plant.poll() == EXIT_PLANT_FAULT else plant.poll()
         if codes.get("recorder") != 0:
-            raise LaunchError(
+            err = LaunchError(
                 f"recorder exited with status {codes.get('recorder')}:\n"
                 f"{procs.procs['recorder'].stderr_tail()}")
+            err.plant_status = plant_status
+            raise err
         bad = {n: c for n, c in codes.items() if c not in (0, None)}
         if bad:
             name = next(iter(bad))

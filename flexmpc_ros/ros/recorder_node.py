@@ -254,9 +254,12 @@ class RecorderNode(FlexNode):
                 self.exit_code = common.EXIT_START_FAILURE
                 print(f"recorder_node: cannot finish {self.bag.path}: {exc}", file=sys.stderr)
         total = sum(self.counts.values())
-        self.get_logger().info(
-            f"closed {self.bag.path}: {total} messages, {self.lost} lost"
-        )
+        if self.write_error is None and self.exit_code == 0:
+            self.get_logger().info(f"closed {self.bag.path}: {total} messages, {self.lost} lost")
+        else:
+            self.get_logger().error(
+                f"gave up on {self.bag.path}: {total} messages taken, readable up to its last "
+                f"flush; {self.lost} lost")
 
     def _status(self):
         values = {
