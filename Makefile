@@ -25,7 +25,7 @@ test: $(STAMP)
 test-faults: $(STAMP)
 	$(BIN)/python -m pytest -q -m faults_live tests/test_ros_faults_live.py
 
-# every --inject case in one realtime MPC run (about 30 s); the figures go to out/fault-study.txt
+# every --inject case but disk-full in one realtime MPC run (about 30 s); the figures go to out/fault-study.txt
 FAULT_STUDY := --inject kill-controller@1 --inject kill-observer@4.5 \
 	--inject stop-controller-200ms@8 --inject garbage-commands@9.2 \
 	--inject garbage-measurements@10.7 --inject garbage-references@12.2 \
