@@ -790,7 +790,8 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
             we = (est.stamp_ns >= ev.t_fault_ns) & (est.stamp_ns < t1)
             rep["estimates"] = int(we.sum())
             rep["estimates_finite"] = bool(np.all(np.isfinite(est.position[we])))
-        plant_last = [s_["values"] for _t, n, s_ in diag if n == "plant"]
+        plant_last = [s_["values"] for _t, n, s_ in sorted(diag, key=lambda d: d[0])
+                      if n == "plant"]
         if plant_last:
             v = plant_last[-1]
             rep["plant_counts"] = {k: v[k] for k in (

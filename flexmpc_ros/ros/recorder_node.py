@@ -24,6 +24,7 @@ realtime_metrics` reads).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
@@ -218,13 +219,24 @@ class RecorderNode(FlexNode):
             self.diagnostics.publish()
         except Exception:  # noqa: BLE001 - reporting must not mask the write error
             pass
-        self.finished = True
+        # stay FAIL_LINGER_S more (statuses every flush) so that the ERROR reaches
+        # /diagnostics' readers before the process exits; then finish
+        self._fail_at = time.monotonic()
+
+    FAIL_LINGER_S = 0.5
+    _fail_at: float | None = None
 
     def _on_flush_timer(self) -> None:
         upd = self.params.take_update()
         if upd is not None and upd.flush_period_s != self._flush_period:
             self._flush_period = upd.flush_period_s
             self._flush_timer.timer_period_ns = int(upd.flush_period_s * 1e9)
+        if self._fail_at is not None:
+            with contextlib.suppress(Exception):
+                self.diagnostics.publish()
+            if time.monotonic() - self._fail_at >= self.FAIL_LINGER_S:
+                self.finished = True
+            return
         if self.write_error is None and not self.bag.closed:
             try:
                 self.bag.flush()
