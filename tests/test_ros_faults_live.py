@@ -238,7 +238,11 @@ def test_killed_observer_stale_estimates_zero_torque(faulted):
     # observer's estimates bring commands again (the controller answers its last estimates
     # until they are stale_after_s old)
     _assert_zero_from_trip(run, ev, restarted=True, in_flight_s=STALE_AFTER_S)
-    ctrl = _statuses(run, "controller", ev.t_fault_ns, ev.t_end_ns + 100_000_000, inj)
+    # the controller reports the stale input (after 0.5 s without one) before the restarted
+    # observer is back; a kill -9 can hold its publishing for up to 2 s (shared memory)
+    r = rep["kill-observer"]
+    back = ev.t_end_ns + int((r["recovery_s"] if r["recovery_s"] is not None else 3.0) * 1e9)
+    ctrl = _statuses(run, "controller", ev.t_fault_ns, back, inj)
     assert any(s["level"] == I.WARN and "stale input" in s["message"]
                and T.STATE_ESTIMATE in s["message"] for s in ctrl), ctrl
 
