@@ -87,8 +87,8 @@ def faulted(tmp_path_factory):
     normal priority so that its start-up does not exhaust the kernel's realtime budget, took
     2.5-3.5 s instead of about 1.2 s to take over on this 2-core host): the controller and the
     observer killed and restarted, then the plant killed (the run then ends with status -9)."""
-    # a restarted observer starts from the initial state: with the default 0.5 rad step its
-    # estimate is far off and the MPC's full torque once drove the mechanism to a dead point
+    # (before the observer acquired its start from the first measurement, a restarted one
+    # began at q0 and, with the default 0.5 rad step, once drove the mechanism to a dead point)
     return _faulted_run(tmp_path_factory.mktemp("faults_live"), FAULTS, 10.0, 0,
                         "plant exited with status -9", step_rad=0.1)
 
@@ -140,7 +140,12 @@ def _assert_zero_from_trip(run, ev, restarted=False, in_flight_s=0.0):
                            else ev.t_end_ns)
     stale = ~(age <= WATCHDOG_S + 1e-12)
     if restarted:
-        back = np.flatnonzero((st >= ev.t_end_ns) & ~stale)
+        # to the first fresh tick after the watchdog acted and the node restarted (a plant
+        # stalled by the kill resumes with its last command, a few of its own ticks old)
+        first_stale = np.flatnonzero(stale)
+        assert first_stale.size, "the watchdog never acted"
+        back = np.flatnonzero((st >= ev.t_end_ns) & ~stale
+                              & (np.arange(st.size) > first_stale[0]))
         assert back.size, "no command applied after the restart"
         tau, stale = tau[:back[0]], stale[:back[0]]
     assert stale.sum() >= TOL["min_stale_ticks"], (stale.sum(), stale.size)
@@ -266,7 +271,15 @@ def test_restarted_observer_estimates_again_and_control_resumes(faulted):
     _st, tau2, age2 = _window(run, back_ns, nxt)
     assert np.mean(age2 <= WATCHDOG_S + 1e-12) >= TOL["fresh_after_min"]
     assert np.all(_rate_per_command(tau2, age2) <= DTAU_MAX_NM + TOL["dtau_slack_nm"])
+    # bumpless: the restarted observer starts at rest at the measured crank angle, so the
+    # mechanism at rest stays there (at q0 its first correction once gave 2.1 N m, 0.7 mm)
+    ps = run.joint(T.PLANT_STATE)
+    w = (ps.stamp_ns > ev.t_end_ns) & (ps.stamp_ns < nxt)
+    q_ref = 0.1
+    assert np.max(np.abs(ps.position[w, 0] - q_ref)) < 2e-3, np.max(np.abs(ps.position[w, 0]))
+    assert np.max(np.abs(tau2)) < 0.1, np.max(np.abs(tau2))
     obs = _statuses(run, "observer", ev.t_ready_ns, nxt, inj)
+    assert any(abs(float(s["values"]["acquired_q_rad"]) - q_ref) < 2e-3 for s in obs), obs
     assert obs and max(int(s["values"]["estimates"]) for s in obs) > 0, obs
 
 

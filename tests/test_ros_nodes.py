@@ -118,6 +118,33 @@ def test_observer_sync_timeout_uses_the_newest_command(ctx):
         node.destroy_node()
 
 
+@pytest.mark.parametrize("acquire", [True, False])
+def test_realtime_observer_acquires_the_crank_angle_from_its_first_measurement(ctx, acquire):
+    """Started beside a plant at rest at 0.3 rad (a restart): with ``acquire`` the estimate
+    is at rest there at once; without it, the filter starts from q0 = 0 and its first
+    correction of that 0.3 rad innovation shows as a large crank rate the MPC would act on."""
+    from flexmpc_ros.ros.observer_node import ObserverNode
+
+    node = ObserverNode(context=ctx, start_parameter_services=False, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("input_delay_steps", value=1),
+        Parameter("acquire", value=acquire)])
+    est = _capture(node, "pub_est")
+    try:
+        q_at, dq_at = [], []
+        for _ in range(3):
+            node._on_measurement(MEAS.encode(time.time_ns(), [0.3, 0.0]))
+            q_at.append(est[-1].position[0])
+            dq_at.append(est[-1].velocity[0])
+        assert np.all(np.abs(np.array(q_at) - 0.3) < 1e-3), q_at
+        if acquire:
+            assert node.acquired_q == 0.3
+            assert np.all(np.abs(dq_at) < 1e-6), dq_at
+        else:
+            assert node.acquired_q is None and np.max(np.abs(dq_at)) > 1.0, dq_at
+    finally:
+        node.destroy_node()
+
+
 def test_mpc_node_answers_like_the_inprocess_loop_and_guards_inputs(ctx):
     from flexmpc_ros.ros.controller_node import MpcNode
 

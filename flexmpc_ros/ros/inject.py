@@ -729,6 +729,10 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
         t_end = ev.t_end_ns or ev.t_fault_ns
         rep["recovery_s"] = None
         good = (a <= 2 * dt_s + 1e-12) & (s >= t_end)
+        if first.size and ev.case in ("kill-controller", "kill-observer", "stop-controller-200ms"):
+            # after the watchdog acted: a plant stalled by the kill (Fast DDS shared memory)
+            # resumes with its last command, a few of its own ticks old, which is no recovery
+            good &= np.arange(a.size) > first[0]
         if good.any():
             k0 = int(np.flatnonzero(good)[0])  # the first command on time after the fault
             rep["recovery_s"] = float((s[k0] - t_end) * 1e-9)

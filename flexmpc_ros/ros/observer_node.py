@@ -18,6 +18,10 @@ measurement waits for it up to ``sync_timeout_s`` (then the newest command known
 sync miss counted). In ``realtime`` the plant applies a command from its next tick on, so
 ``input_delay_steps = 1`` matches it; nothing waits there.
 
+Start (``realtime``, ``acquire``): the first valid measurement sets the prior's crank angle, so
+that an observer started beside a running plant (a restart after a crash) does not begin at q0
+with an error the MPC would act on.
+
 Bad input: a message that does not decode, or has the wrong names or sizes, is refused
 (counted, WARN) and does not step the observer: it is no sample of the plant's sensors, and
 stepping on it would run the observer's clock ahead of the plant's (a stray publisher at the
@@ -79,6 +83,10 @@ class ObserverNodeConfig:
     diagnostics_period_s: float = field(default=0.2, metadata={
         "doc": "period of the /diagnostics status (wall time)", "unit": "s", "min": 0.01,
         "max": 60.0})
+    acquire: bool = field(default=True, metadata={
+        "doc": "realtime: the first valid measurement sets the estimate's crank angle (at "
+        "rest) before the first step, so that an observer started beside a running plant (a "
+        "restart) begins where the plant is", "unit": ""})
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -109,6 +117,9 @@ class ObserverNode(FlexNode):
         scenario = self.scenario_params.scenario
         blocks = build_blocks(scenario, with_plant=False)
         self.observer = blocks.observer
+        self._x0 = np.array(self.observer.x_hat)            # the prior: rest at q0
+        self._i_q = blocks.model_sys.state_index("q")
+        self.acquired_q: float | None = None
         self.nominal = ErlsModel(scenario.model)
         self.est_names = content.state_estimate_names(self.nominal, self.observer)
         self.meas_codec = JointStateCodec(T.MEASUREMENT_NAMES)
@@ -237,6 +248,15 @@ class ObserverNode(FlexNode):
                 u = self.commands[older[-1]] if older else self.u_prev
             self.u_prev = u
         t0 = time.perf_counter()
+        if (self.realtime and self.cfg.acquire and self.acquired_q is None and y is not None
+                and np.all(np.isfinite(y))):
+            # start where the plant is: at rest at the measured crank angle (the encoder reads
+            # q + uA; uA is zero at rest), then the first step corrects that prior
+            x0 = self._x0.copy()
+            x0[self._i_q] = float(y[0])
+            self.observer.reset(x0)
+            self.acquired_q = float(y[0])
+            self.get_logger().info(f"estimate acquired at q = {self.acquired_q:.6g} rad")
         if y is None:
             self.n_invalid += 1
             self.observer.step_predict_only(self.u_prev)
@@ -259,6 +279,7 @@ class ObserverNode(FlexNode):
         values = {
             "mode": self.cfg.mode,
             "estimates": self.n_meas,
+            "acquired_q_rad": math.nan if self.acquired_q is None else self.acquired_q,
             "rate_hz": self.rate.rate_hz(),
             "predict_only": self.observer.n_predict_only,
             "invalid_measurements": self.n_invalid,
