@@ -480,6 +480,15 @@ class FaultInjector:
     def __call__(self, procs) -> None:
         self._run(procs)
 
+    _watcher: _Watcher | None = None
+
+    def prepare(self, procs) -> None:
+        """Before the plant starts (``run_graph`` calls it): the injector's participant joins
+        the graph now, not in the middle of the run, and has seen the nodes' statuses."""
+        domain = int(procs.env["ROS_DOMAIN_ID"])
+        self._watcher = _in_thread(lambda: _Watcher(domain), self._own_priority)
+        self._watcher.wait_status("plant", 0.0, 5.0)
+
     def _run(self, procs) -> None:
         from . import launcher as L
 
@@ -488,7 +497,8 @@ class FaultInjector:
         domain = self._domain = int(procs.env["ROS_DOMAIN_ID"])
         # its middleware threads inherit the creating thread's policy: with SCHED_FIFO beside
         # the realtime nodes it discovers them in ms instead of seconds (normal priority)
-        watcher = _in_thread(lambda: _Watcher(domain), self._own_priority)
+        watcher = self._watcher or _in_thread(lambda: _Watcher(domain), self._own_priority)
+        self._watcher = None
         try:
             for f in self.faults:
                 wait = f.at_s - (time.monotonic() - t0)

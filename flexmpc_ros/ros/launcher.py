@@ -793,6 +793,11 @@ def run_graph(
         rt_problems: list[str] = []
         if mode == "realtime" and rt_priority:
             rt_problems = set_realtime_priority(procs, int(rt_priority))
+        # an on_started hook's own participants join before the loop starts: a participant
+        # joining a running graph stalled the plant up to 0.34 s (Fast DDS discovery)
+        prepare = getattr(on_started, "prepare", None)
+        if prepare is not None:
+            prepare(procs)
         started, message = launcher.call_start(10.0)
         if not started:
             _check_alive(procs, "at start")
