@@ -22,6 +22,7 @@ test: $(STAMP)
 	$(BIN)/ruff check flexmpc_ros tests
 	$(BIN)/python -m pytest -q
 
+# every live fault test, the ones marked timing_live (deselected in `make test`) too
 test-faults: $(STAMP)
 	$(BIN)/python -m pytest -q -m faults_live tests/test_ros_faults_live.py
 

@@ -201,6 +201,7 @@ def _statuses(run, name, t0_ns, t1_ns, inj=None):
     return out
 
 
+@pytest.mark.timing_live
 @pytest.mark.parametrize("which", ["faulted", "stalled", "bad_inputs", "pid_inputs"])
 def test_every_fault_ran(which, request):
     inj, run, rep = request.getfixturevalue(which)
@@ -211,6 +212,7 @@ def test_every_fault_ran(which, request):
     assert not run.truncated and run.diagnostics
 
 
+@pytest.mark.timing_live
 def test_killed_controller_gives_zero_torque_then_resumes_within_dtau(faulted):
     inj, run, rep = faulted
     ev, r = _events(inj)["kill-controller"], rep["kill-controller"]
@@ -234,6 +236,7 @@ def test_killed_controller_gives_zero_torque_then_resumes_within_dtau(faulted):
     assert ctrl and max(int(s["values"]["commands"]) for s in ctrl) > 0
 
 
+@pytest.mark.timing_live
 def test_stopped_controller_counted_watchdog_and_no_backlog(stalled):
     inj, run, rep = stalled
     ev, r = _events(inj)["stop-controller-200ms"], rep["stop-controller-200ms"]
@@ -260,6 +263,7 @@ def test_stopped_controller_counted_watchdog_and_no_backlog(stalled):
     assert any(s["level"] == I.ERROR and "watchdog" in s["message"] for s in after)
 
 
+@pytest.mark.timing_live
 def test_killed_observer_stale_estimates_zero_torque(faulted):
     inj, run, rep = faulted
     ev = _events(inj)["kill-observer"]
@@ -276,6 +280,7 @@ def test_killed_observer_stale_estimates_zero_torque(faulted):
                and T.STATE_ESTIMATE in s["message"] for s in ctrl), ctrl
 
 
+@pytest.mark.timing_live
 def test_restarted_observer_estimates_again_and_control_resumes(faulted):
     """The restarted observer (a new process, from the initial state) gets measurements again
     (the package's Fast DDS profile: before it, 1 restart in 3 was not back within 3.7 s), its
@@ -307,6 +312,7 @@ def test_restarted_observer_estimates_again_and_control_resumes(faulted):
     assert obs and max(int(s["values"]["estimates"]) for s in obs) > 0, obs
 
 
+@pytest.mark.timing_live
 def test_killed_plant_stale_inputs_reported_without_busy_loops(faulted):
     inj, run, rep = faulted
     ev = _events(inj)["kill-plant"]
@@ -331,6 +337,7 @@ def test_parse_inject_and_fault_validation():
         I.Fault("kill-observer", float("nan"))
 
 
+@pytest.mark.timing_live
 def test_garbage_commands_refused_while_the_controller_keeps_control(stalled):
     inj, run, rep = stalled
     ev, r = _events(inj)["garbage-commands"], rep["garbage-commands"]
@@ -365,6 +372,7 @@ def _cli_blocks(out: str) -> dict[str, dict[str, str]]:
     return blocks
 
 
+@pytest.mark.timing_live
 def test_cli_inject_prints_the_figures(tmp_path):
     """A two-fault study from the command line: the controller stopped 200 ms, then garbage
     commands."""
@@ -428,6 +436,7 @@ def _estimates_finite(run):
         np.isfinite(est.velocity))
 
 
+@pytest.mark.timing_live
 def test_garbage_measurements_are_refused_without_stepping_the_observer(bad_inputs):
     inj, run, rep = bad_inputs
     ev, r = _events(inj)["garbage-measurements"], rep["garbage-measurements"]
@@ -449,6 +458,7 @@ def test_garbage_measurements_are_refused_without_stepping_the_observer(bad_inpu
     assert any(s["level"] == I.WARN and "refused measurements" in s["message"] for s in obs)
 
 
+@pytest.mark.timing_live
 def test_garbage_references_are_refused_and_the_reference_kept(bad_inputs):
     inj, run, rep = bad_inputs
     ev, r = _events(inj)["garbage-references"], rep["garbage-references"]
@@ -459,6 +469,7 @@ def test_garbage_references_are_refused_and_the_reference_kept(bad_inputs):
     _torque_ok(run, ev)
 
 
+@pytest.mark.timing_live
 def test_sensor_nan_gives_predict_only_steps_and_finite_estimates(bad_inputs):
     inj, run, rep = bad_inputs
     ev, r = _events(inj)["sensor-nan"], rep["sensor-nan"]
@@ -477,6 +488,7 @@ def test_sensor_nan_gives_predict_only_steps_and_finite_estimates(bad_inputs):
     assert any(s["level"] == I.WARN and "invalid measurements" in s["message"] for s in obs)
 
 
+@pytest.mark.timing_live
 def test_solver_trouble_shifted_plan_then_safe_stop_then_recovery(bad_inputs):
     inj, run, rep = bad_inputs
     ev, r = _events(inj)["solver-trouble"], rep["solver-trouble"]
@@ -512,8 +524,15 @@ def test_pid_holds_on_garbage_and_nan_measurements(pid_inputs):
     assert tau.size and np.all(np.isfinite(tau)) and np.ptp(tau) < 0.05, np.ptp(tau)
 
 
-def test_bad_parameters_are_refused_at_run_time_with_a_reason(bad_inputs):
-    inj, run, rep = bad_inputs
+@pytest.fixture(scope="module")
+def params_live(tmp_path_factory):
+    """Realtime MPC run (SCHED_FIFO): only the invalid parameter changes (in CI)."""
+    return _faulted_run(tmp_path_factory.mktemp("params_live"),
+                        [I.Fault("bad-parameters", 1.0, 0.0)], 2.5, 20, "plant finished")
+
+
+def test_bad_parameters_are_refused_at_run_time_with_a_reason(params_live):
+    inj, run, rep = params_live
     ev = _events(inj)["bad-parameters"]
     assert ev.error is None and len(ev.refusals) == len(I.BAD_PARAMETERS), ev
     reasons = list(ev.refusals.values())
@@ -528,6 +547,7 @@ def test_bad_parameters_are_refused_at_run_time_with_a_reason(bad_inputs):
     assert tau.size and np.all(np.isfinite(tau))
 
 
+@pytest.mark.timing_live
 def test_valid_limit_changes_take_effect_at_the_next_step_without_a_glitch(bad_inputs):
     """tau_max 1 N m and dtau_max 0.25 N m set at run time, then a 0.2 rad reference step: the
     move reaches the new torque limit and stays within both, the crank gets there, and the
