@@ -222,7 +222,9 @@ def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_comma
     from flexmpc_ros.ros.controller_node import MpcNode
 
     node = MpcNode(context=ctx, start_parameter_services=False, parameter_overrides=[
-        Parameter("mode", value="realtime"), Parameter("mpc.dtau_max_nm", value=1.0)])
+        Parameter("mode", value="realtime"), Parameter("mpc.dtau_max_nm", value=1.0),
+        # 15 ms: a pause of the test between two estimates is no gap
+        Parameter("stale_after_s", value=0.015)])
     cmds = _capture(node)
     blocks = build_blocks(Scenario(), with_plant=False)
     nominal = ErlsModel(blocks.scenario.model)
@@ -264,6 +266,13 @@ def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_comma
         assert node.n_plant_torque_plans == 3
         t8 = estimate(t6)                                      # t7 late: within 1 of t6 and t7
         assert abs(t8 - t6) <= 1.0 + 1e-9 and abs(t8 - t7) <= 1.0 + 1e-9, (t6, t7, t8)
+        assert node.n_resumes == 0
+        # after a gap in the estimates our last command is too old to be applied: only the
+        # plant's torque bounds the move (t8 + 1.5 reported: up to t8 + 2.5, not t8 + 1)
+        time.sleep(0.05)
+        t9 = estimate(t8 + 1.5)
+        assert node.n_resumes == 1
+        assert t9 > t8 + 1.0 + 1e-6 and abs(t9 - (t8 + 1.5)) <= 1.0 + 1e-9, (t8, t9)
     finally:
         node.destroy_node()
 

@@ -321,6 +321,7 @@ class MpcNode(ControllerBase):
             elif gap:
                 u_prev = 0.0
             self.n_resumes += int(gap)
+            self._last_input_ns = now
         res = self.mpc.step(x, q_ref, u_prev, first_range)
         self.safe_sent = False
         self._publish(stamp, res.tau_nm)
