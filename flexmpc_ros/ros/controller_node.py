@@ -231,8 +231,7 @@ class MpcNode(ControllerBase):
         from ..sim.closedloop import build_blocks
 
         self.node_params = ConfigParameters(
-            self, ControllerNodeConfig,
-            read_only=("mode", "diagnostics_period_s"))
+            self, ControllerNodeConfig, read_only=("mode", "diagnostics_period_s"))
         self.scenario_params = ScenarioParameters(
             self, "mpc", ("control_dt_s", "q0_rad", "tau_max_nm"), model=True, observer=True,
             mpc=True)

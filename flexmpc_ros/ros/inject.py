@@ -38,6 +38,7 @@ import contextlib
 import math
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -193,6 +194,21 @@ def cpu_fractions(pids: dict[str, int], window_s: float = 1.0) -> dict[str, floa
 
 
 # ---------------------------------------------------------------------- watcher
+def _injector_node(domain_id: int, name: str, **node_kw):
+    """A context of the injector's own (localhost discovery, the package's Fast DDS profile,
+    no signal handlers) on ``domain_id``, and a node ``name`` in it."""
+    import rclpy
+
+    from . import launcher as L
+
+    with L._discovery_env("localhost"):
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx, domain_id=domain_id,
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    return ctx, rclpy.create_node(name, context=ctx, start_parameter_services=False,
+                                  **node_kw)
+
+
 class _Watcher:
     """An rclpy node of the injector: reads /diagnostics, publishes garbage commands."""
 
@@ -202,16 +218,10 @@ class _Watcher:
         from rclpy.experimental import EventsExecutor
         from sensor_msgs.msg import JointState
 
-        from . import launcher as L
         from .common import pub_qos, qos
 
         self.rclpy = rclpy
-        with L._discovery_env("localhost"):
-            self.ctx = rclpy.Context()
-            rclpy.init(context=self.ctx, domain_id=domain_id,
-                       signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("flexmpc_injector", context=self.ctx,
-                                      start_parameter_services=False)
+        self.ctx, self.node = _injector_node(domain_id, "flexmpc_injector")
         self.ex = EventsExecutor(context=self.ctx)
         self.ex.add_node(self.node)
         self.lock = threading.Lock()
@@ -370,17 +380,10 @@ class _Slot:
     def __init__(self, domain_id: int):
         import rclpy
 
-        from . import launcher as L
-
         self.rclpy = rclpy
-        with L._discovery_env("localhost"):
-            self.ctx = rclpy.Context()
-            rclpy.init(context=self.ctx, domain_id=domain_id,
-                       signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
         # rmw_fastrtps creates the participant with the context's first node
-        self.node = rclpy.create_node("flexmpc_injector_slot", context=self.ctx,
-                                      start_parameter_services=False,
-                                      enable_rosout=False)
+        self.ctx, self.node = _injector_node(domain_id, "flexmpc_injector_slot",
+                                             enable_rosout=False)
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -389,14 +392,6 @@ class _Slot:
 
 
 # ---------------------------------------------------------------------- injector
-def _wait_exit(proc, timeout_s: float) -> bool:
-    """Wait up to ``timeout_s`` for ``proc`` to exit; whether it did."""
-    deadline = time.monotonic() + timeout_s
-    while proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return proc.poll() is not None
-
-
 def _in_thread(fn, priority: int | None):
     """``fn()`` in a new thread running SCHED_FIFO at ``priority`` (unchanged if None, 0 or not
     permitted), so that the threads it creates inherit that policy; returns its result."""
@@ -475,7 +470,6 @@ class FaultInjector:
         # the injector's own threads: below every node (the recorder has rt_priority)
         self._own_priority = max(int(rt_priority) - 1, 1) if rt_priority else None
         self._slots: list[_Slot] = []
-        self._domain = 0
 
     def __call__(self, procs) -> None:
         self._run(procs)
@@ -494,7 +488,7 @@ class FaultInjector:
 
         self.t_start_ns = time.time_ns()
         t0 = time.monotonic()
-        domain = self._domain = int(procs.env["ROS_DOMAIN_ID"])
+        domain = int(procs.env["ROS_DOMAIN_ID"])
         # its middleware threads inherit the creating thread's policy: with SCHED_FIFO beside
         # the realtime nodes it discovers them in ms instead of seconds (normal priority)
         watcher = self._watcher or _in_thread(lambda: _Watcher(domain), self._own_priority)
@@ -593,7 +587,8 @@ class FaultInjector:
         # the killed node's participant id: taken, so that the restart gets a fresh one
         t_kill = time.monotonic()
         try:
-            self._slots.append(_in_thread(lambda: _Slot(self._domain), self._own_priority))
+            domain = int(procs.env["ROS_DOMAIN_ID"])
+            self._slots.append(_in_thread(lambda: _Slot(domain), self._own_priority))
         except Exception as exc:  # noqa: BLE001 - the restart goes on without it
             print(f"fault injection: no participant slot ({exc})", file=sys.stderr)
         time.sleep(max(f.down_s - (time.monotonic() - t_kill), 0.0))
@@ -611,7 +606,6 @@ class FaultInjector:
         else:
             ev.error = f"the restarted {name} did not report within {self.ready_timeout_s:g} s"
         return ev
-
 
     @staticmethod
     def _disk_full(procs, watcher: _Watcher, ev: FaultEvent) -> FaultEvent:
@@ -640,7 +634,8 @@ class FaultInjector:
             ev.error = f"cannot limit the recorder's file size: {exc}"
             return ev
         t0 = time.monotonic()
-        _wait_exit(rec, 10.0)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            rec.popen.wait(timeout=10.0)
         ev.t_end_ns = time.time_ns()
         ev.recorder_exit = rec.poll()
         if ev.recorder_exit is None:
