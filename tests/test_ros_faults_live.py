@@ -532,8 +532,10 @@ def test_pid_holds_on_garbage_and_nan_measurements(pid_inputs):
 @pytest.fixture(scope="module")
 def params_live(tmp_path_factory):
     """Realtime MPC run (SCHED_FIFO): only the invalid parameter changes (in CI)."""
+    # 4 s: the eight service calls took about 1 s on a loaded host, and the controller must
+    # still be running for 0.3 s after them (2.5 s once left no tick after the calls)
     return _faulted_run(tmp_path_factory.mktemp("params_live"),
-                        [I.Fault("bad-parameters", 1.0, 0.0)], 2.5, 20, "plant finished")
+                        [I.Fault("bad-parameters", 1.0, 0.0)], 4.0, 20, "plant finished")
 
 
 def test_bad_parameters_are_refused_at_run_time_with_a_reason(params_live):
