@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-faults fault-study lint venv clean
+.PHONY: demo test test-timing test-faults fault-study lint venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +21,18 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check flexmpc_ros tests
 	$(BIN)/python -m pytest -q
+	$(MAKE) --no-print-directory test-timing
 
-# every live fault test, the ones marked timing_live (deselected in `make test`) too
+# the live fault tests that assert realtime timing (marked timing_live, deselected above): on a
+# shared 2-core host one of them fails in about one run in six for the host's sake (README,
+# "Which run where"), so the failed ones run once more, in a new session on new graphs; a test
+# must then pass
+test-timing: $(STAMP)
+	$(BIN)/python -m pytest -q -m timing_live tests/test_ros_faults_live.py || { \
+		echo "test-timing: running the failed timing_live tests once more, on new graphs"; \
+		$(BIN)/python -m pytest -q -m timing_live --last-failed tests/test_ros_faults_live.py; }
+
+# every live fault test in one session, without a second chance
 test-faults: $(STAMP)
 	$(BIN)/python -m pytest -q -m faults_live tests/test_ros_faults_live.py
 
