@@ -26,11 +26,15 @@ test: $(STAMP)
 # the live fault tests that assert realtime timing (marked timing_live, deselected above): on a
 # shared 2-core host one of them fails in about one run in six for the host's sake (README,
 # "Which run where"), so the failed ones run once more, in a new session on new graphs; a test
-# must then pass
+# must then pass. A session is stopped (SIGINT) after TIMING_LIMIT_S: it takes about 55 s, and
+# a graph that hangs (Fast DDS after a kill -9, seen once) must not hang the suite
+TIMING_LIMIT_S ?= 240
+TIMING := timeout --signal=INT --kill-after=30 $(TIMING_LIMIT_S) $(BIN)/python -m pytest -q \
+	-m timing_live
 test-timing: $(STAMP)
-	$(BIN)/python -m pytest -q -m timing_live tests/test_ros_faults_live.py || { \
+	$(TIMING) tests/test_ros_faults_live.py || { \
 		echo "test-timing: running the failed timing_live tests once more, on new graphs"; \
-		$(BIN)/python -m pytest -q -m timing_live --last-failed tests/test_ros_faults_live.py; }
+		$(TIMING) --last-failed tests/test_ros_faults_live.py; }
 
 # every live fault test in one session, without a second chance
 test-faults: $(STAMP)

@@ -624,3 +624,20 @@ def test_recording_path_checks_leave_devices_alone(tmp_path):
             L.run_graph(Scenario(controller="pid", duration_s=0.5), mode="realtime", bag=full,
                         log_dir=tmp_path / "logs")
         assert stat.S_ISCHR(os.stat(full).st_mode)   # still the device
+
+
+def test_injector_thread_helper_gives_up_after_its_timeout():
+    """A participant whose creation blocks (seen once after a kill -9) must not hang the
+    injector: the helper raises TimeoutError and leaves the thread behind."""
+    import threading
+    import time
+
+    gate = threading.Event()
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError, match="within 0.2 s"):
+        I._in_thread(gate.wait, None, 0.2)
+    assert time.monotonic() - t0 < 1.0
+    gate.set()
+    assert I._in_thread(lambda: 7, None, 1.0) == 7
+    with pytest.raises(ValueError, match="bad"):
+        I._in_thread(lambda: (_ for _ in ()).throw(ValueError("bad")), None, 1.0)

@@ -265,6 +265,18 @@ class _Watcher:
             time.sleep(0.02)
         return False
 
+    def wait_joined(self, nodes: list[str], timeout_s: float) -> bool:
+        """Wait until each garbage publisher has matched two subscriptions (a node and the
+        recorder) and a status of each of ``nodes`` has arrived; False after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                heard = all(n in self.last_rx for n in nodes)
+            if heard and all(p.get_subscription_count() >= 2 for p in self.pubs.values()):
+                return True
+            time.sleep(0.02)
+        return False
+
     def plant_matched(self, key: str) -> int:
         """The plant's last reported count of matched endpoints ``key``."""
         with self.lock:
@@ -370,6 +382,10 @@ class _Watcher:
         self.rclpy.try_shutdown(context=self.ctx)
 
 
+#: how long the injector waits for the empty participant of a restart (_Slot)
+SLOT_TIMEOUT_S = 3.0
+
+
 class _Slot:
     """An empty participant that takes the lowest free Fast DDS participant id: made right
     after a kill -9, it holds the dead node's id (and its ports) so that the restarted node gets
@@ -392,9 +408,11 @@ class _Slot:
 
 
 # ---------------------------------------------------------------------- injector
-def _in_thread(fn, priority: int | None):
+def _in_thread(fn, priority: int | None, timeout_s: float | None = None):
     """``fn()`` in a new thread running SCHED_FIFO at ``priority`` (unchanged if None, 0 or not
-    permitted), so that the threads it creates inherit that policy; returns its result."""
+    permitted), so that the threads it creates inherit that policy; returns its result.
+    ``timeout_s``: raise TimeoutError if it has not returned by then (the thread is left
+    behind as a daemon)."""
     out: dict = {}
 
     def body():
@@ -408,7 +426,9 @@ def _in_thread(fn, priority: int | None):
 
     t = threading.Thread(target=body, daemon=True)
     t.start()
-    t.join()
+    t.join(timeout_s)
+    if t.is_alive():
+        raise TimeoutError(f"not done within {timeout_s:g} s")
     if "error" in out:
         raise out["error"]
     return out["value"]
@@ -436,6 +456,7 @@ class FaultEvent:
     refusals: dict[str, str | None] = field(default_factory=dict)  # bad-parameters: reasons
     retuned: dict = field(default_factory=dict)  # retune: values set, new reference, times
     recorder_exit: int | None = None  # disk-full: the recorder's exit status
+    notes: list[str] = field(default_factory=list)  # what went otherwise than planned, not an error
     error: str | None = None
 
 
@@ -478,10 +499,14 @@ class FaultInjector:
 
     def prepare(self, procs) -> None:
         """Before the plant starts (``run_graph`` calls it): the injector's participant joins
-        the graph now, not in the middle of the run, and has seen the nodes' statuses."""
+        the graph now, not in the middle of the run. The start waits until its endpoints are
+        matched with the nodes' and every node's status has reached it: a participant that
+        joined a running graph stalled the plant 0.34 s, and one that joined just before the
+        start was followed by a 0.33 s stall of the observer and the controller at 0.1 s
+        into the run (docs/design.md, "Live timing tests in CI")."""
         domain = int(procs.env["ROS_DOMAIN_ID"])
         self._watcher = _in_thread(lambda: _Watcher(domain), self._own_priority)
-        self._watcher.wait_status("plant", 0.0, 5.0)
+        self._watcher.wait_joined(list(procs.procs), 5.0)
 
     def _run(self, procs) -> None:
         from . import launcher as L
@@ -584,12 +609,16 @@ class FaultInjector:
             with watcher.lock:
                 ev.statuses = {n: st for _t, n, st in watcher.log}
             return ev
-        # the killed node's participant id: taken, so that the restart gets a fresh one
+        # the killed node's participant id: taken, so that the restart gets a fresh one. At
+        # normal priority and waited for SLOT_TIMEOUT_S at most: once (1 of about 25 kills of
+        # the observer, 2026-12-15) the participant's creation blocked for good right after
+        # the kill, and the injector's SCHED_FIFO middleware threads spun on both cores
         t_kill = time.monotonic()
         try:
             domain = int(procs.env["ROS_DOMAIN_ID"])
-            self._slots.append(_in_thread(lambda: _Slot(domain), self._own_priority))
+            self._slots.append(_in_thread(lambda: _Slot(domain), None, SLOT_TIMEOUT_S))
         except Exception as exc:  # noqa: BLE001 - the restart goes on without it
+            ev.notes.append(f"no participant slot for the restart ({exc})")
             print(f"fault injection: no participant slot ({exc})", file=sys.stderr)
         time.sleep(max(f.down_s - (time.monotonic() - t_kill), 0.0))
         t_restart = time.monotonic()
@@ -719,6 +748,8 @@ def fault_report(run, injector: FaultInjector, watchdog_s: float = 0.005, dt_s: 
                      "periods": int(w.sum())}
         if ev.error:
             rep["error"] = ev.error
+        if ev.notes:
+            rep["notes"] = "; ".join(ev.notes)
         rep["zero_torque_periods"] = int(np.sum(u == 0.0))
         stale = ~(a <= watchdog_s + 1e-12)
         rep["watchdog_periods"] = int(np.sum(stale))
@@ -838,7 +869,8 @@ def format_report(reports: list[dict]) -> str:
     lines = []
     for r in reports:
         lines.append(f"fault {r['case']} at {r['t_fault_s']:.3f} s"
-                     + (f" (error: {r['error']})" if r.get("error") else "") + ":")
+                     + (f" (error: {r['error']})" if r.get("error") else "")
+                     + (f" (note: {r['notes']})" if r.get("notes") else "") + ":")
         for k in ("periods", "zero_torque_periods", "watchdog_periods", "max_command_age_s",
                   "first_watchdog_after_fault_s", "recovery_s", "on_time_fraction_after",
                   "dtau_at_resumption_nm", "max_dtau_after_recovery_nm",
