@@ -641,3 +641,13 @@ def test_injector_thread_helper_gives_up_after_its_timeout():
     assert I._in_thread(lambda: 7, None, 1.0) == 7
     with pytest.raises(ValueError, match="bad"):
         I._in_thread(lambda: (_ for _ in ()).throw(ValueError("bad")), None, 1.0)
+
+
+def test_report_lines_carry_a_fault_note():
+    """A restart that went on without its participant slot says so in the printed figures."""
+    text = I.format_report([{"case": "kill-observer", "t_fault_s": 4.0, "recovery_s": 1.5,
+                             "notes": "no participant slot for the restart (timeout)"}])
+    first = text.splitlines()[0]
+    assert first.startswith("fault kill-observer at 4.000 s") and "(note: no participant slot" \
+        in first, text
+    assert "recovery_s: 1.5" in text, text
