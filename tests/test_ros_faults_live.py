@@ -42,7 +42,7 @@ TOL = {
 }
 DT_S = 1e-3
 #: the reference step of every faulted run: a graph stalled at the start of a run (the observer
-#: and the controller blocked 0.33 s at 0.1 s, twice in about 40 runs on 2026-12-15, cause not
+#: and the controller blocked 0.33 s at 0.1 s, twice in about 50 runs on 2026-12-15, cause not
 #: found) leaves the crank coasting under the watchdog's zero torque; from the default 0.5 rad
 #: step it reached the emulator's end of travel (1.31 rad, a plant fault) both times
 STEP_RAD = 0.1
@@ -385,9 +385,8 @@ def test_cli_inject_prints_the_figures(tmp_path):
     commands."""
     cli = subprocess.run(
         [sys.executable, "-m", "flexmpc_ros.cli", "run", "--mode", "realtime", "--duration",
-         "4.0", "--step", str(STEP_RAD), "--inject", "stop-controller-200ms@1.0", "--inject",
-         "garbage-commands@2.2",
-         "--bag", str(tmp_path / "s.mcap")],
+         "4.0", "--step", str(STEP_RAD), "--inject", "stop-controller-200ms@1.0",
+         "--inject", "garbage-commands@2.2", "--bag", str(tmp_path / "s.mcap")],
         capture_output=True, text=True, timeout=120)
     assert cli.returncode == 0, cli.stderr
     out = cli.stdout
@@ -639,8 +638,24 @@ def test_injector_thread_helper_gives_up_after_its_timeout():
     assert time.monotonic() - t0 < 1.0
     gate.set()
     assert I._in_thread(lambda: 7, None, 1.0) == 7
+
+    def fails():
+        raise ValueError("bad")
+
     with pytest.raises(ValueError, match="bad"):
-        I._in_thread(lambda: (_ for _ in ()).throw(ValueError("bad")), None, 1.0)
+        I._in_thread(fails, None, 1.0)
+
+
+def test_mpc_only_cases_in_a_graph_without_the_mpc_are_an_error_not_a_crash():
+    """retune, bad-parameters, solver-trouble, kill-observer on a PID graph: one check says so
+    before anything is done (the watcher is not touched)."""
+    class Procs:
+        procs = {"plant": None, "pid": None, "recorder": None}
+
+    inj = I.FaultInjector([])
+    for case in I.MPC_ONLY:
+        ev = inj._one(I.Fault(case, 1.0, 0.0), Procs(), None, None)
+        assert ev.case == case and ev.error == "no MPC controller in this graph", ev
 
 
 def test_report_lines_carry_a_fault_note():

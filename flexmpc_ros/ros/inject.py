@@ -542,6 +542,9 @@ class FaultInjector:
     def _one(self, f: Fault, procs, watcher: _Watcher, L) -> FaultEvent:
         name = CASE_NODE[f.case]
         ev = FaultEvent(f.case, time.time_ns())
+        if f.case in MPC_ONLY and "controller" not in procs.procs:
+            ev.error = "no MPC controller in this graph"
+            return ev
         if f.case in GARBAGE_TOPICS:
             topic = GARBAGE_TOPICS[f.case]
             # beside realtime nodes the sending thread needs their scheduling too
@@ -553,9 +556,6 @@ class FaultInjector:
                 ev.error = f"the garbage publisher had not matched {topic}'s readers within 5 s"
             return ev
         if f.case == "bad-parameters":
-            if "controller" not in procs.procs:
-                ev.error = "no MPC controller in this graph"
-                return ev
             try:
                 for values in BAD_PARAMETERS:
                     key = ", ".join(f"{k}={v!r}" for k, v in values.items())
@@ -681,9 +681,6 @@ class FaultInjector:
         limits must bound the move; the old values are set again after ``down_s``."""
         from .codec import JointStateCodec
 
-        if "controller" not in procs.procs:
-            ev.error = "no MPC controller in this graph"
-            return ev
         with watcher.lock:
             q_ref = [float(st["values"]["q_ref_rad"]) for _t, n, st in watcher.log
                      if n == "controller" and "q_ref_rad" in st["values"]]
