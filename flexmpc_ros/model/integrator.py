@@ -78,14 +78,26 @@ class FrozenTangentIntegrator:
         Pade sub-steps per frozen interval.
     propagator : {"pade34", "expm"}
         ``"expm"`` (scipy's matrix exponential, slow) is kept for checking the Pade form.
+    backend : {"compiled", "numpy"}
+        ``"compiled"`` runs the Pade form as one numba kernel (:mod:`flexmpc_ros.model.kernel`,
+        compiled or loaded from cache here, at construction); ``"numpy"`` is the reference
+        implementation below. The ``expm`` propagator always runs on numpy.
+
+    Attributes
+    ----------
+    last_outputs : ndarray, shape ``(2,)`` or None
+        ``[q_encoder, u10_local]`` at the state the last compiled step returned (None after a
+        numpy step): the kernel has them at no extra cost.
     """
 
     def __init__(self, model: ErlsModel, n_frozen: int = 1, n_sub: int = 2,
-                 propagator: str = "pade34", corrector: bool = True):
+                 propagator: str = "pade34", corrector: bool = True, backend: str = "compiled"):
         if int(n_frozen) < 1 or int(n_sub) < 1:
             raise ValueError(f"n_frozen and n_sub must be >= 1, got {n_frozen}, {n_sub}")
         if propagator not in ("pade34", "expm"):
             raise ValueError(f"propagator must be 'pade34' or 'expm', got {propagator!r}")
+        if backend not in ("compiled", "numpy"):
+            raise ValueError(f"backend must be 'compiled' or 'numpy', got {backend!r}")
         self.model = model
         self.n_frozen = int(n_frozen)
         self.n_sub = int(n_sub)
@@ -96,6 +108,14 @@ class FrozenTangentIntegrator:
         nd = model.ndof
         self._acc = np.zeros(nd)
         self._eq = model.input_vector
+        self.backend = backend
+        self.last_outputs = None
+        self._kernel = None
+        if backend == "compiled":
+            from flexmpc_ros.model.kernel import CompiledStep, warm_up
+
+            warm_up()
+            self._kernel = CompiledStep(model, self._poles, self._residues)
 
     def reset(self) -> None:
         """Forget the acceleration history (call whenever the state is set from outside).
@@ -107,6 +127,16 @@ class FrozenTangentIntegrator:
 
     def step(self, x: np.ndarray, tau: float, dt_s: float) -> np.ndarray:
         """Advance ``x`` by ``dt_s`` with the torque ``tau`` held; returns the new state."""
+        self.last_outputs = None
+        if self._kernel is not None and self.propagator == "pade34" and self.ddq_tangent:
+            status, x_new, acc, y = self._kernel.step(
+                np.asarray(x, dtype=float), tau, dt_s, self.n_frozen, self.n_sub,
+                self.corrector, self._acc)
+            if status == 0:
+                self._acc = acc
+                self.last_outputs = y
+                return x_new
+            # out of the ordinary: the numpy path repeats the step and raises its own error
         H = dt_s / self.n_frozen
         x = np.array(x, dtype=float)
         for _ in range(self.n_frozen):

@@ -46,6 +46,49 @@ class LinkAngles:
     sin_transmission: float
 
 
+#: Status codes of :func:`loop_closure` (shared with the compiled plant kernel).
+CLOSED, NOT_FINITE, CANNOT_ASSEMBLE, NEAR_DEAD_POINT = 0, 1, 2, 3
+
+
+def loop_closure(q: float, L1: float, L2: float, L3: float, L4: float):
+    """The loop closure at crank angle ``q`` as plain floats, without raising.
+
+    Returns ``(status, th2, th3, dth2, dth3, ddth2, ddth3, detail)``: ``status`` is one of
+    ``CLOSED``, ``NOT_FINITE``, ``CANNOT_ASSEMBLE``, ``NEAR_DEAD_POINT``; ``detail`` is
+    ``sin(th2 - th3)`` when the loop closes, ``|BD|`` when it cannot be assembled. Written with
+    scalar ``math`` only, so that the compiled plant kernel (:mod:`flexmpc_ros.model.kernel`)
+    compiles this very function.
+    """
+    if not math.isfinite(q):
+        return NOT_FINITE, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    c1, s1 = math.cos(q), math.sin(q)
+    # vector from D to B
+    bx, by = L1 * c1 + L4, L1 * s1
+    d2 = bx * bx + by * by
+    d = math.sqrt(d2)
+    cos_g = (d2 + L3 * L3 - L2 * L2) / (2.0 * d * L3) if d > 0 else 2.0
+    if not -1.0 < cos_g < 1.0:
+        return CANNOT_ASSEMBLE, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, d
+    th3 = math.atan2(by, bx) + math.acos(cos_g)  # C to the left of D->B: the open branch
+    c3, s3 = math.cos(th3), math.sin(th3)
+    cx, cy = L3 * c3 - bx, L3 * s3 - by  # B->C
+    th2 = math.atan2(cy, cx)
+    c2, s2 = math.cos(th2), math.sin(th2)
+    sin_mu = s2 * c3 - c2 * s3  # sin(th2 - th3)
+    if abs(sin_mu) < SIN_TRANSMISSION_MIN:
+        return NEAR_DEAD_POINT, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, sin_mu
+    det = L2 * L3 * sin_mu
+    # columns: a = L2 e_perp(th2), b = -L3 e_perp(th3); solve [a b] x = rhs by Cramer's rule
+    ax, ay = -L2 * s2, L2 * c2
+    bxx, byy = L3 * s3, -L3 * c3
+    rx, ry = L1 * s1, -L1 * c1
+    dth2, dth3 = (rx * byy - bxx * ry) / det, (ax * ry - ay * rx) / det
+    rx = L1 * c1 + L2 * dth2 * dth2 * c2 - L3 * dth3 * dth3 * c3
+    ry = L1 * s1 + L2 * dth2 * dth2 * s2 - L3 * dth3 * dth3 * s3
+    ddth2, ddth3 = (rx * byy - bxx * ry) / det, (ax * ry - ay * rx) / det
+    return CLOSED, th2, th3, dth2, dth3, ddth2, ddth3, sin_mu
+
+
 def link_angles(q: float, L1: float, L2: float, L3: float, L4: float) -> LinkAngles:
     """Solve the loop closure at crank angle ``q`` [rad] on the open branch.
 
@@ -55,43 +98,20 @@ def link_angles(q: float, L1: float, L2: float, L3: float, L4: float) -> LinkAng
         If the loop cannot close at ``q`` or the transmission angle is within
         ``SIN_TRANSMISSION_MIN`` of a dead point; also for a non-finite ``q``.
     """
-    if not math.isfinite(q):
+    status, th2, th3, dth2, dth3, ddth2, ddth3, detail = loop_closure(q, L1, L2, L3, L4)
+    if status == NOT_FINITE:
         raise DeadPointError(f"crank angle must be finite, got {q!r}")
-    c1, s1 = math.cos(q), math.sin(q)
-    # vector from D to B
-    bx, by = L1 * c1 + L4, L1 * s1
-    d2 = bx * bx + by * by
-    d = math.sqrt(d2)
-    cos_g = (d2 + L3 * L3 - L2 * L2) / (2.0 * d * L3) if d > 0 else 2.0
-    if not -1.0 < cos_g < 1.0:
+    if status == CANNOT_ASSEMBLE:
         raise DeadPointError(
-            f"the linkage cannot be assembled at q = {q:.6f} rad (|BD| = {d:.6f} m with "
+            f"the linkage cannot be assembled at q = {q:.6f} rad (|BD| = {detail:.6f} m with "
             f"L2 = {L2}, L3 = {L3})"
         )
-    th3 = math.atan2(by, bx) + math.acos(cos_g)  # C to the left of D->B: the open branch
-    c3, s3 = math.cos(th3), math.sin(th3)
-    cx, cy = L3 * c3 - bx, L3 * s3 - by  # B->C
-    th2 = math.atan2(cy, cx)
-    c2, s2 = math.cos(th2), math.sin(th2)
-    sin_mu = s2 * c3 - c2 * s3  # sin(th2 - th3)
-    if abs(sin_mu) < SIN_TRANSMISSION_MIN:
+    if status == NEAR_DEAD_POINT:
         raise DeadPointError(
             f"q = {q:.6f} rad is at or near a dead point of the linkage "
-            f"(|sin(th2 - th3)| = {abs(sin_mu):.4g} < {SIN_TRANSMISSION_MIN})"
+            f"(|sin(th2 - th3)| = {abs(detail):.4g} < {SIN_TRANSMISSION_MIN})"
         )
-    det = L2 * L3 * sin_mu
-    # columns: a = L2 e_perp(th2), b = -L3 e_perp(th3); solve [a b] x = rhs by Cramer's rule
-    ax, ay = -L2 * s2, L2 * c2
-    bxx, byy = L3 * s3, -L3 * c3
-
-    def solve(rx: float, ry: float) -> tuple[float, float]:
-        return (rx * byy - bxx * ry) / det, (ax * ry - ay * rx) / det
-
-    dth2, dth3 = solve(L1 * s1, -L1 * c1)
-    rx = L1 * c1 + L2 * dth2 * dth2 * c2 - L3 * dth3 * dth3 * c3
-    ry = L1 * s1 + L2 * dth2 * dth2 * s2 - L3 * dth3 * dth3 * s3
-    ddth2, ddth3 = solve(rx, ry)
-    return LinkAngles((q, th2, th3), (1.0, dth2, dth3), (0.0, ddth2, ddth3), sin_mu)
+    return LinkAngles((q, th2, th3), (1.0, dth2, dth3), (0.0, ddth2, ddth3), detail)
 
 
 def dead_point_angle(L1: float, L2: float, L3: float, L4: float) -> float | None:

@@ -91,10 +91,18 @@ class PlantEmulator:
         self.last_tau_applied_nm = 0.0
         self.n_invalid_commands = 0
         self.n_saturated = 0
-        self._y = self._noisy(self.model.outputs(self.x))
+        self._set_true_outputs(self.model.outputs(self.x))
+        self._y = self._noisy(self._y_true)
+
+    def _set_true_outputs(self, y: np.ndarray) -> None:
+        self._y_true = y
+        self._y_true_of = self.x          # the state they belong to
 
     def _noisy(self, y: np.ndarray) -> np.ndarray:
+        """``y`` plus the sensor noise (the noise stream advances only while a std is set)."""
         a = self.actuator
+        if a.noise_q_std_rad == 0.0 and a.noise_u10_std_m == 0.0:
+            return y
         noise = self._rng_sensor.standard_normal(2)
         return y + noise * np.array([a.noise_q_std_rad, a.noise_u10_std_m])
 
@@ -119,8 +127,14 @@ class PlantEmulator:
         return self._y.copy()
 
     def true_outputs(self) -> np.ndarray:
-        """Noise-free ``[q, u10_local]`` at the current time."""
-        return self.model.outputs(self.x)
+        """Noise-free ``[q, u10_local]`` at the current time.
+
+        The values the last step computed with the state (the compiled kernel's own, so that
+        a noise-free measurement equals them exactly); recomputed if ``x`` was replaced.
+        """
+        if self._y_true_of is not self.x:
+            self._set_true_outputs(self.model.outputs(self.x))
+        return self._y_true.copy()
 
     def step(self, tau_cmd_nm: float, dt_s: float) -> np.ndarray:
         """Apply ``tau_cmd_nm`` for ``dt_s`` seconds; return the new measurement.
@@ -136,16 +150,21 @@ class PlantEmulator:
         if not (math.isfinite(dt_s) and dt_s > 0):
             raise ValueError(f"dt_s must be a positive number, got {dt_s!r}")
         tau = self.applied_torque(float(tau_cmd_nm))
+        integ = self.integrator
         try:
-            x_new = self.integrator.step(self.x, tau, dt_s)
-            self.model.angles(x_new[-1])
+            x_new = integ.step(self.x, tau, dt_s)
+            y = integ.last_outputs      # the compiled step checked the range and has them
+            if y is None:
+                self.model.angles(x_new[-1])
+                y = self.model.outputs(x_new)
         except (DeadPointError, FloatingPointError, np.linalg.LinAlgError) as exc:
             raise PlantFault(f"plant left its valid range at t = {self.t_s:.4f} s: {exc}") from exc
         self.x = x_new
         self.t_s += dt_s
         self.last_tau_applied_nm = tau
-        self._y = self._noisy(self.model.outputs(self.x))
-        return self.measure()
+        self._set_true_outputs(y)
+        self._y = self._noisy(y)
+        return self._y.copy()
 
     def plant_state_names(self) -> tuple[str, ...]:
         """Names of the generalized coordinates: ``q`` then the elastic ones."""

@@ -1,0 +1,455 @@
+r"""Compiled step of the plant emulator (numba).
+
+:class:`CompiledStep` runs one call of :meth:`FrozenTangentIntegrator.step
+<flexmpc_ros.model.integrator.FrozenTangentIntegrator.step>` (predictor, frozen ERLS
+coefficients at the mid-interval point, corrector, Pade (3, 4) sub-steps) as one compiled
+function, and also returns the plant's outputs ``[q_encoder, u10_local]`` at the new state. It
+computes the same equations as the numpy path of :mod:`flexmpc_ros.model.integrator` and
+:mod:`flexmpc_ros.model.erls`, which stays the reference (the tests hold the two equal to a
+relative 1e-12 over a 2 s run); only the order of the floating-point operations differs.
+
+What makes it fast, besides compilation:
+
+* the configuration-dependent matrices ``M, K, G1, G2`` are sums of ``5 x 3`` constant basis
+  matrices weighted by trigonometric functions of the link angles; the kernel keeps only the
+  entries that some element touches (about 60 % of the ``n_full^2``), each with its 15
+  weights;
+* ``[I_n 0; S^T]`` applied to the full-vector columns is written out (copy plus one row);
+* the two complex ``ndof x ndof`` factorizations are a small LU with partial pivoting on
+  ``|re| + |im|`` (the pivot rule of LAPACK's ``zgetrf``).
+
+Numba's on-disk cache keeps the machine code between processes; :func:`warm_up` compiles (or
+loads) it and is called when an emulator is built, so no compilation happens inside a control
+loop. When anything is out of the ordinary (a dead point, a non-finite state, a singular
+propagator matrix) the kernel returns a status instead of raising, and the caller repeats the
+step on the numpy path, which raises the error with its full explanation.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numba
+import numpy as np
+
+from flexmpc_ros.model import kinematics
+
+#: statuses returned by the kernel (anything but OK: repeat the step on the numpy path)
+OK, OUT_OF_RANGE, NOT_FINITE, SINGULAR = 0, 1, 2, 3
+
+#: floating-point licences: fused multiply-add, reassociation and reciprocals, but not the
+#: assumption that no NaN or infinity occurs (the kernel tests for them)
+_FASTMATH = {"contract", "reassoc", "arcp", "nsz"}
+
+_loop_closure = numba.njit(cache=True, nogil=True)(kinematics.loop_closure)
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _angles(q, lengths, q_dead, zero_by, cos_by_min, ang):
+    """Link angles at ``q`` into ``ang`` = [th(3), dth(3), ddth(3)]; returns a status."""
+    if not math.isfinite(q):
+        return OUT_OF_RANGE
+    if abs(q) >= q_dead:
+        return OUT_OF_RANGE
+    if zero_by and abs(math.cos(q)) < cos_by_min:
+        return OUT_OF_RANGE
+    st, th2, th3, dth2, dth3, ddth2, ddth3, _ = _loop_closure(
+        q, lengths[0], lengths[1], lengths[2], lengths[3])
+    if st != 0:
+        return OUT_OF_RANGE
+    ang[0], ang[1], ang[2] = q, th2, th3
+    ang[3], ang[4], ang[5] = 1.0, dth2, dth3
+    ang[6], ang[7], ang[8] = 0.0, ddth2, ddth3
+    return OK
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _configuration(ang, lengths, link_off, ent_i, ent_j, coef, nodes_i, nodes_s, rot_rows,
+                   rot_link, M, K, G1, G2, S, S2):
+    """``M, K, G1, G2, S, S2`` at the link angles ``ang`` (as ErlsModel.configuration).
+
+    ``coef[kind, b, e]`` is the weight of basis function ``b`` of entry ``e``'s link in the
+    matrix of ``kind`` (M, K, A1, A2); the entries of link ``l`` are
+    ``link_off[l]:link_off[l + 1]`` and sit at ``(ent_i[e], ent_j[e])`` (an entry shared by two
+    links appears once for each).
+    """
+    M[:] = 0.0
+    K[:] = 0.0
+    G1[:] = 0.0
+    G2[:] = 0.0
+    for link in range(3):
+        th = ang[link]
+        c, sn = math.cos(th), math.sin(th)
+        g0, g1, g2, g3, g4 = 1.0, c, sn, c * c - sn * sn, 2.0 * sn * c
+        d1 = ang[3 + link]
+        d2 = ang[6 + link]
+        for e in range(link_off[link], link_off[link + 1]):
+            vm = (g0 * coef[0, 0, e] + g1 * coef[0, 1, e] + g2 * coef[0, 2, e]
+                  + g3 * coef[0, 3, e] + g4 * coef[0, 4, e])
+            vk = (g0 * coef[1, 0, e] + g1 * coef[1, 1, e] + g2 * coef[1, 2, e]
+                  + g3 * coef[1, 3, e] + g4 * coef[1, 4, e])
+            va1 = (g0 * coef[2, 0, e] + g1 * coef[2, 1, e] + g2 * coef[2, 2, e]
+                   + g3 * coef[2, 3, e] + g4 * coef[2, 4, e])
+            va2 = (g0 * coef[3, 0, e] + g1 * coef[3, 1, e] + g2 * coef[3, 2, e]
+                   + g3 * coef[3, 3, e] + g4 * coef[3, 4, e])
+            i, j = ent_i[e], ent_j[e]
+            M[i, j] += vm
+            K[i, j] += vk
+            G1[i, j] += d1 * va1
+            G2[i, j] += d2 * va1 + d1 * d1 * va2
+    L1 = lengths[0]
+    c0, s0 = math.cos(ang[0]), math.sin(ang[0])
+    for k in range(nodes_i.shape[0]):
+        link = nodes_i[k, 0]
+        ix, iy = nodes_i[k, 1], nodes_i[k, 2]
+        th = ang[link]
+        c, sn = math.cos(th), math.sin(th)
+        d1, d2 = ang[3 + link], ang[6 + link]
+        Ls = nodes_s[k] * lengths[link]
+        vx, vy = -Ls * d1 * sn, Ls * d1 * c
+        ax = Ls * (-d2 * sn - d1 * d1 * c)
+        ay = Ls * (d2 * c - d1 * d1 * sn)
+        if link == 1:      # the coupler's base is B
+            vx += -L1 * s0
+            vy += L1 * c0
+            ax += -L1 * c0
+            ay += -L1 * s0
+        S[ix], S[iy], S2[ix], S2[iy] = vx, vy, ax, ay
+    for k in range(rot_rows.shape[0]):
+        S[rot_rows[k]] = ang[3 + rot_link[k]]
+        S2[rot_rows[k]] = ang[6 + rot_link[k]]
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _frozen_coefficients(x_m, ddq_m, n, alpha, beta, J_m, M, K, G1, G2, S, S2,
+                         Mb, Db, Kb, c, vec, cols):
+    """Tangent second-order system at ``x_m`` (as ErlsModel.frozen_coefficients).
+
+    ``vec`` (at least 5 rows of ``n + 1``) and ``cols`` (``n + 1`` by ``3 n + 3``) are work
+    arrays.
+    """
+    nf = n + 1
+    dq = x_m[n]
+    MS, MS2, G1du, G1u, G2u = vec[0], vec[1], vec[2], vec[3], vec[4]
+    for i in range(nf):
+        a = 0.0
+        b = 0.0
+        for j in range(nf):
+            a += M[i, j] * S[j]
+            b += M[i, j] * S2[j]
+        MS[i], MS2[i] = a, b
+        a = 0.0
+        b = 0.0
+        d = 0.0
+        for j in range(n):
+            a += G1[i, j] * x_m[j]
+            b += G1[i, j] * x_m[n + 1 + j]
+            d += G2[i, j] * x_m[n + 1 + j]
+        G1du[i], G1u[i], G2u[i] = a, b, d
+    # the full-vector columns [M | MS + G1 u | 2q'G1 + aM | h_v | q'^2 G2 + q''G1 | c]
+    ncol = 3 * n + 3
+    for i in range(nf):
+        for j in range(n):
+            cols[i, j] = M[i, j]
+            cols[i, n + 1 + j] = (2.0 * dq) * G1[i, j] + alpha * M[i, j]
+            cols[i, 2 * n + 2 + j] = (dq * dq) * G2[i, j] + ddq_m * G1[i, j]
+        cols[i, n] = MS[i] + G1u[i]
+        cols[i, 2 * n + 1] = 2.0 * (dq * MS2[i] + G1du[i] + dq * G2u[i])
+        cols[i, 3 * n + 2] = (-dq * (dq * MS2[i] + 2.0 * G1du[i] + 2.0 * dq * G2u[i])
+                              - ddq_m * G1u[i])
+    # rows: the free rows as they are, the q row as S^T times the full rows (into row n)
+    for col in range(ncol):
+        v = 0.0
+        for i in range(nf):
+            v += S[i] * cols[i, col]
+        cols[n, col] = v
+    for i in range(nf):
+        for j in range(nf):
+            Mb[i, j] = cols[i, j]
+            Db[i, j] = cols[i, n + 1 + j]
+        for j in range(n):
+            Kb[i, j] = cols[i, 2 * n + 2 + j]
+        Kb[i, n] = 0.0
+        c[i] = cols[i, 3 * n + 2]
+    for i in range(n):
+        for j in range(n):
+            Db[i, j] += beta * K[i, j]
+            Kb[i, j] += K[i, j]
+    Mb[n, n] += J_m
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _lu(A, piv):
+    """In-place LU of the complex matrix ``A`` with partial pivoting; False if singular."""
+    n = A.shape[0]
+    for k in range(n):
+        p = k
+        best = abs(A[k, k].real) + abs(A[k, k].imag)
+        for i in range(k + 1, n):
+            v = abs(A[i, k].real) + abs(A[i, k].imag)
+            if v > best:
+                best, p = v, i
+        if best == 0.0:
+            return False
+        piv[k] = p
+        if p != k:
+            for j in range(n):
+                A[k, j], A[p, j] = A[p, j], A[k, j]
+        inv = 1.0 / A[k, k]
+        for i in range(k + 1, n):
+            A[i, k] *= inv
+            f = A[i, k]
+            if f != 0:
+                for j in range(k + 1, n):
+                    A[i, j] -= f * A[k, j]
+    return True
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _lu_solve(A, piv, b):
+    """Solve ``A x = b`` in place with the factors of :func:`_lu`."""
+    n = A.shape[0]
+    for k in range(n):
+        p = piv[k]
+        if p != k:
+            b[k], b[p] = b[p], b[k]
+    for i in range(n):
+        s = b[i]
+        for j in range(i):
+            s -= A[i, j] * b[j]
+        b[i] = s
+    for i in range(n - 1, -1, -1):
+        s = b[i]
+        for j in range(i + 1, n):
+            s -= A[i, j] * b[j]
+        b[i] = s / A[i, i]
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _frozen_pass(x, x_m, ddq_m, tau, H, n_sub, n, alpha, beta, J_m, eq, poles, residues,
+                 lengths, q_dead, zero_by, cos_by_min, link_off, ent_i, ent_j, coef, nodes_i,
+                 nodes_s, rot_rows, rot_link, x1, x_half, mats, vec, cols, lus, pivs, cvec):
+    """One frozen-coefficient interval: end state into ``x1``, mid state into ``x_half``.
+
+    The remaining arguments are work arrays (see :func:`_step`).
+    """
+    nd = n + 1
+    ang = vec[15, :9]
+    st = _angles(x_m[-1], lengths, q_dead, zero_by, cos_by_min, ang)
+    if st != OK:
+        return st
+    M, K, G1, G2, Mb, Db, Kb = mats[0], mats[1], mats[2], mats[3], mats[4], mats[5], mats[6]
+    S, S2, c, g, Mbv, gKz, xn, xc = vec[5], vec[6], vec[7], vec[8], vec[9], vec[10], \
+        vec[11:13].ravel(), vec[13:15].ravel()
+    S[:] = 0.0
+    S2[:] = 0.0
+    _configuration(ang, lengths, link_off, ent_i, ent_j, coef, nodes_i, nodes_s, rot_rows,
+                   rot_link, M, K, G1, G2, S, S2)
+    _frozen_coefficients(x_m, ddq_m, n, alpha, beta, J_m, M, K, G1, G2, S, S2, Mb, Db, Kb, c,
+                         vec, cols)
+    for i in range(nd):
+        g[i] = tau * eq[i] - c[i]
+    h = H / n_sub
+    npole = poles.shape[0]
+    csts = cvec[1, :npole]
+    for t in range(npole):
+        cst = h / poles[t]
+        csts[t] = cst
+        cst2 = cst * cst
+        for i in range(nd):
+            for j in range(nd):
+                lus[t, i, j] = Mb[i, j] + cst * Db[i, j] + cst2 * Kb[i, j]
+        if not _lu(lus[t], pivs[t]):
+            return SINGULAR
+    xc[:] = x
+    rhs = cvec[0]
+    for step in range(n_sub):
+        for i in range(nd):
+            a = 0.0
+            b = 0.0
+            for j in range(nd):
+                a += Mb[i, j] * xc[j]
+                b += Kb[i, j] * xc[nd + j]
+            Mbv[i] = a
+            gKz[i] = g[i] - b
+        xn[:] = 0.0
+        for t in range(npole):
+            cst = csts[t]
+            r2 = 2.0 * residues[t]
+            for i in range(nd):
+                rhs[i] = Mbv[i] + cst * gKz[i]
+            _lu_solve(lus[t], pivs[t], rhs)
+            for i in range(nd):
+                yv = rhs[i]
+                xn[i] += (r2 * yv).real
+                xn[nd + i] += (r2 * (xc[nd + i] + cst * yv)).real
+        xc[:] = xn
+        if n_sub % 2 == 0:
+            if step + 1 == n_sub // 2:
+                x_half[:] = xc
+        else:
+            if step + 1 == n_sub // 2:
+                x_half[:] = 0.5 * xc
+            elif step + 1 == n_sub // 2 + 1:
+                x_half += 0.5 * xc
+    if n_sub == 1:
+        x_half[:] = 0.5 * (x + xc)
+    x1[:] = xc
+    return OK
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
+    """One emulator step on the packed arrays of :class:`CompiledStep` (a status).
+
+    ``io`` is ``[x (2 ndof) | acc (ndof) | y (2)]``: the state and the previous interval's
+    mean acceleration in; the new state, acceleration and outputs out (only on ``OK``).
+    """
+    n, zero_by, i_ua, i_u9, i_u10, n_nodes, n_rot, n_ent = (
+        ic[0], ic[1] != 0, ic[2], ic[3], ic[4], ic[5], ic[6], ic[7])
+    nd = n + 1
+    o = 8
+    link_off = ic[o:o + 4]
+    o += 4
+    ent_i = ic[o:o + n_ent]
+    o += n_ent
+    ent_j = ic[o:o + n_ent]
+    o += n_ent
+    nodes_i = ic[o:o + 3 * n_nodes].reshape((n_nodes, 3))
+    o += 3 * n_nodes
+    rot_rows = ic[o:o + n_rot]
+    o += n_rot
+    rot_link = ic[o:o + n_rot]
+    alpha, beta, J_m, q_dead, cos_by_min = fc[0], fc[1], fc[2], fc[3], fc[4]
+    lengths = fc[5:9]
+    poles = np.empty(2, dtype=np.complex128)
+    residues = np.empty(2, dtype=np.complex128)
+    for t in range(2):
+        poles[t] = complex(fc[9 + 2 * t], fc[10 + 2 * t])
+        residues[t] = complex(fc[13 + 2 * t], fc[14 + 2 * t])
+    o = 17
+    eq = fc[o:o + nd]
+    o += nd
+    nodes_s = fc[o:o + n_nodes]
+    o += n_nodes
+    coef = fc[o:o + 20 * n_ent].reshape((4, 5, n_ent))
+
+    H = dt_s / n_frozen
+    xc = io[:2 * nd].copy()
+    a = io[2 * nd:3 * nd].copy()
+    x_m = np.empty(2 * nd)
+    x1 = np.empty(2 * nd)
+    x_half = np.empty(2 * nd)
+    # work arrays of the passes, allocated once per step
+    mats = np.empty((7, nd, nd))
+    vec = np.empty((16, max(nd, 9)))
+    cols = np.empty((nd, 3 * n + 3))
+    lus = np.empty((2, nd, nd), dtype=np.complex128)
+    pivs = np.empty((2, nd), dtype=np.int64)
+    cvec = np.empty((2, nd), dtype=np.complex128)
+    n_eff = max(n_sub, 2) if corrector else n_sub
+    for _ in range(n_frozen):
+        for i in range(nd):
+            x_m[i] = xc[i] + 0.5 * H * a[i]
+            x_m[nd + i] = xc[nd + i] + 0.5 * H * xc[i] + 0.125 * H * H * a[i]
+        for i in range(nd - 1):             # elastic coordinates: not extrapolated with a
+            x_m[i] = xc[i]
+            x_m[nd + i] = xc[nd + i] + 0.5 * H * xc[i]
+        for _p in range(1 + corrector):
+            st = _frozen_pass(xc, x_m, a[nd - 1], tau, H, n_eff, n, alpha, beta, J_m, eq,
+                              poles, residues, lengths, q_dead, zero_by, cos_by_min, link_off,
+                              ent_i, ent_j, coef, nodes_i, nodes_s, rot_rows, rot_link, x1,
+                              x_half, mats, vec, cols, lus, pivs, cvec)
+            if st != OK:
+                return st
+            x_m[:] = x_half
+            for i in range(nd):
+                a[i] = (x1[i] - xc[i]) / H
+        for i in range(2 * nd):
+            if not math.isfinite(x1[i]):
+                return NOT_FINITE
+        xc[:] = x1
+    ang = np.empty(9)
+    st = _angles(xc[-1], lengths, q_dead, zero_by, cos_by_min, ang)
+    if st != OK:
+        return st
+    q = xc[-1]
+    if i_ua >= 0:
+        q += xc[nd + i_ua]
+    th3 = ang[2]
+    io[:2 * nd] = xc
+    io[2 * nd:3 * nd] = a
+    io[3 * nd] = q
+    io[3 * nd + 1] = -math.sin(th3) * xc[nd + i_u9] + math.cos(th3) * xc[nd + i_u10]
+    return OK
+
+
+class CompiledStep:
+    """The constants of one :class:`~flexmpc_ros.model.erls.ErlsModel`, packed for the kernel.
+
+    Two flat arrays (floats, integers) carry them, so that a call converts few arguments.
+    ``step(x, tau, dt_s, n_frozen, n_sub, corrector, acc)`` returns ``(status, x_new, acc_new,
+    y)`` with ``y = [q_encoder, u10_local]`` at ``x_new``; on a status other than ``OK`` the
+    other values are undefined and nothing was changed.
+    """
+
+    def __init__(self, model, poles: np.ndarray, residues: np.ndarray):
+        from flexmpc_ros.model.erls import COS_BY_MIN
+
+        nf = model.n_full
+        basis = model._basis.reshape(4, 3, 5, nf, nf)    # kind (M, K, A1, A2), link, b
+        link_off = [0]
+        ent_i, ent_j, coef = [], [], []
+        for link in range(3):
+            touched = np.any(basis[:, link] != 0.0, axis=(0, 1))
+            ii, jj = np.nonzero(touched)
+            ent_i.append(ii)
+            ent_j.append(jj)
+            coef.append(basis[:, link][:, :, ii, jj])
+            link_off.append(link_off[-1] + ii.size)
+        nodes = np.array([(lk, ix, iy) for lk, _, ix, iy in model._node_rows], dtype=np.int64)
+        p = model.params
+        self._ic = np.concatenate([
+            [model.n_elastic, int(model._zero_by), -1 if model.i_uA is None else model.i_uA,
+             model.i_u9, model.i_u10, len(nodes), model._rot_rows.size, link_off[-1]],
+            link_off, *ent_i, *ent_j, nodes.ravel(), model._rot_rows, model._rot_link,
+        ]).astype(np.int64)
+        poles = np.asarray(poles, dtype=complex)
+        residues = np.asarray(residues, dtype=complex)
+        if poles.shape != (2,) or residues.shape != (2,):
+            raise ValueError("the kernel takes the two upper poles of the (3, 4) Pade form")
+        self._fc = np.concatenate([
+            [p.alpha, p.beta, p.J_m, math.inf if model._q_dead is None else model._q_dead,
+             COS_BY_MIN], model._lengths,
+            np.column_stack([poles.real, poles.imag]).ravel(),
+            np.column_stack([residues.real, residues.imag]).ravel(),
+            model.input_vector, [s for _, s, _, _ in model._node_rows],
+            np.concatenate(coef, axis=2).ravel(),
+        ]).astype(float)
+        self._nd = model.ndof
+        self._y0 = np.zeros(2)
+
+    def step(self, x, tau, dt_s, n_frozen, n_sub, corrector, acc):
+        nd = self._nd
+        io = np.concatenate((x, acc, self._y0))      # a new buffer: the results are its views
+        st = _step(io, float(tau), float(dt_s), int(n_frozen), int(n_sub), bool(corrector),
+                   self._fc, self._ic)
+        return st, io[:2 * nd], io[2 * nd:3 * nd], io[3 * nd:]
+
+
+_WARM_S: float | None = None
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) the kernel once per process; returns seconds spent."""
+    global _WARM_S
+    if _WARM_S is None:
+        from flexmpc_ros.model.erls import ErlsModel
+        from flexmpc_ros.model.integrator import pade_poles
+
+        t0 = time.perf_counter()
+        model = ErlsModel()
+        kern = CompiledStep(model, *pade_poles(3, 4))
+        kern.step(np.zeros(model.nstates), 0.0, 1e-3, 1, 2, True, np.zeros(model.ndof))
+        _WARM_S = time.perf_counter() - t0
+    return _WARM_S
