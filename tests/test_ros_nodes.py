@@ -62,9 +62,9 @@ def test_observer_lockstep_waits_for_the_previous_command(ctx):
         assert len(est) == 1
         node._on_measurement(MEAS.encode(1_000_000, ys[1]))     # needs the command of t0
         assert len(est) == 1 and node.pending is not None         # waits
-        node._on_command(CMD.encode(0, None, None, [us[0]]))     # now it can go
+        node.take_command(CMD.encode(0, None, None, [us[0]]))     # now it can go
         assert len(est) == 2 and node.pending is None
-        node._on_command(CMD.encode(1_000_000, None, None, [us[1]]))
+        node.take_command(CMD.encode(1_000_000, None, None, [us[1]]))
         node._on_measurement(MEAS.encode(2_000_000, ys[2]))     # command already there
         assert len(est) == 3
         # the same estimates as the in-process loop
@@ -79,13 +79,13 @@ def test_observer_lockstep_waits_for_the_previous_command(ctx):
         # old or repeated measurements are dropped; NaN is predict-only, still finite
         node._on_measurement(MEAS.encode(1_000_000, ys[1]))
         assert node.n_dropped == 1 and len(est) == 3
-        node._on_command(CMD.encode(2_000_000, None, None, [0.0]))
+        node.take_command(CMD.encode(2_000_000, None, None, [0.0]))
         node._on_measurement(MEAS.encode(3_000_000, [math.nan, 0.0]))
         assert len(est) == 4 and node.n_invalid == 1 and node.observer.n_predict_only == 1
         assert np.all(np.isfinite(est[-1].position)) and np.all(np.isfinite(est[-1].velocity))
         # wrong names or sizes, undecodable bytes: refused, no step, no estimate
         x_before = node.observer.x_hat.copy()
-        node._on_command(CMD.encode(3_000_000, None, None, [0.0]))
+        node.take_command(CMD.encode(3_000_000, None, None, [0.0]))
         node._on_measurement(JointStateCodec(("crank",)).encode(4_000_000, [1.0]))
         node._on_measurement(MEAS.encode(4_000_000, []))
         node._on_measurement(b"\x00\x01\x00\x00\x01")
@@ -95,7 +95,7 @@ def test_observer_lockstep_waits_for_the_previous_command(ctx):
         node._on_measurement(MEAS.encode(4_000_000, ys[3]))   # the real one still goes through
         assert len(est) == 5 and est[-1].stamp_ns == 4_000_000
         assert not np.array_equal(node.observer.x_hat, x_before)
-        node._on_command(CMD.encode(5, None, None, [math.inf]))  # refused, counted
+        node.take_command(CMD.encode(5, None, None, [math.inf]))  # refused, counted
         assert node.n_bad_commands == 1
     finally:
         node.destroy_node()
@@ -159,21 +159,21 @@ def test_mpc_node_answers_like_the_inprocess_loop_and_guards_inputs(ctx):
         loop.command(y, 0.5)  # steps the reference observer too
         msg = content.state_estimate(0, nominal, blocks.observer)
         data = est_codec.encode(0, msg["position"], msg["velocity"])
-        node._on_input(data)                      # lockstep, no reference yet: waits
+        node.take_input(data)                      # lockstep, no reference yet: waits
         assert cmds == [] and node.pending is not None
         _reference(node, 0.5)                     # the reference releases it
         assert len(cmds) == 1 and cmds[0].stamp_ns == 0
         assert cmds[0].effort[0] == loop.u_prev   # bit for bit the in-process command
         # wrong names -> the safe command (zero), stamped with the estimate's stamp
         bad = JointStateCodec(("q",)).encode(1_000_000, [0.0], [0.0])
-        node._on_input(bad)
+        node.take_input(bad)
         assert cmds[-1].effort[0] == 0.0 and cmds[-1].stamp_ns == 1_000_000
         assert node.n_invalid == 1 and node.n_safe == 1
         # a non-finite estimate: the MPC's own fallback, finite and within the limit
         pos = np.array(msg["position"])
         pos[0] = math.nan
         pos[1] = math.nan
-        node._on_input(est_codec.encode(2_000_000, pos, msg["velocity"]))
+        node.take_input(est_codec.encode(2_000_000, pos, msg["velocity"]))
         tau = cmds[-1].effort[0]
         assert math.isfinite(tau) and abs(tau) <= node.mpc.config.tau_max_nm
         assert node.mpc.n_invalid_inputs == 1
@@ -200,14 +200,14 @@ def test_realtime_controller_answers_stale_estimates_with_the_safe_command(ctx):
     msg = content.state_estimate(0, nominal, blocks.observer)
     try:
         now = time.time_ns()
-        node._on_input(est_codec.encode(now, msg["position"], msg["velocity"]))
+        node.take_input(est_codec.encode(now, msg["position"], msg["velocity"]))
         assert cmds[-1].effort[0] == 0.0 and node.n_safe == 1  # no reference yet: safe
         _reference(node, 0.5)
-        node._on_input(est_codec.encode(time.time_ns(), msg["position"], msg["velocity"]))
+        node.take_input(est_codec.encode(time.time_ns(), msg["position"], msg["velocity"]))
         fresh = cmds[-1].effort[0]
         assert fresh != 0.0
         old = time.time_ns() - 50_000_000  # 50 ms old
-        node._on_input(est_codec.encode(old, msg["position"], msg["velocity"]))
+        node.take_input(est_codec.encode(old, msg["position"], msg["velocity"]))
         assert node.n_stale == 1 and cmds[-1].effort[0] == fresh  # "hold"
         assert cmds[-1].stamp_ns == old
     finally:
@@ -235,7 +235,7 @@ def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_comma
     def estimate(tau_plant):
         effort = np.zeros(len(names))
         effort[0] = tau_plant
-        node._on_input(est_codec.encode(time.time_ns(), msg["position"], msg["velocity"],
+        node.take_input(est_codec.encode(time.time_ns(), msg["position"], msg["velocity"],
                                         effort))
         return cmds[-1].effort[0]
 
@@ -258,7 +258,7 @@ def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_comma
             t6 = estimate(t6)
         assert t6 > 2.0 and node.n_plant_torque_plans == 2, t6
         # a stale estimate gets the safe zero; it answers an old stamp, the plant keeps t6
-        node._on_input(est_codec.encode(time.time_ns() - 50_000_000, msg["position"],
+        node.take_input(est_codec.encode(time.time_ns() - 50_000_000, msg["position"],
                                         msg["velocity"], np.zeros(len(names))))
         assert cmds[-1].effort[0] == 0.0 and node.n_stale == 1
         t7 = estimate(t6)
@@ -286,11 +286,11 @@ def test_pid_node_matches_the_inprocess_pid_and_guards_inputs(ctx):
     try:
         _reference(node, 0.5)
         for k, q in enumerate([0.0, 0.01, 0.03]):
-            node._on_input(MEAS.encode(k * 1_000_000, [q, 0.0]))
+            node.take_input(MEAS.encode(k * 1_000_000, [q, 0.0]))
             assert cmds[-1].effort[0] == ref.step(0.5, q, 1e-3)
-        node._on_input(JointStateCodec(("crank",)).encode(9, [0.1]))   # wrong names
+        node.take_input(JointStateCodec(("crank",)).encode(9, [0.1]))   # wrong names
         assert cmds[-1].effort[0] == 0.0 and node.n_invalid == 1
-        node._on_input(MEAS.encode(10, [math.nan, 0.0]))                # PID holds its output
+        node.take_input(MEAS.encode(10, [math.nan, 0.0]))                # PID holds its output
         assert cmds[-1].effort[0] == ref.last_output_nm and node.pid.n_invalid_inputs == 1
     finally:
         node.destroy_node()

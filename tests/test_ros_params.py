@@ -192,7 +192,7 @@ def test_pid_node_gains_change_at_run_time(ctx):
 def test_params_file_values_round_trip_through_rcl(tmp_path):
     values = {"a": 1e-05, "b": math.inf, "c": -math.inf, "d": '{"k": [1, 2], "s": "x\'y"}',
               "e": 5.0, "f": 3, "g": True, "h": "5", "i": ""}
-    f = L.write_params_file(tmp_path / "p.yaml", values)
+    f = L.write_params_file(tmp_path / "p.yaml", {"probe": values})
     c = rclpy.Context()
     rclpy.init(context=c, args=["--ros-args", "--params-file", str(f)], domain_id=231,
                signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
@@ -284,6 +284,22 @@ def test_expected_matches_counts_every_endpoint():
     assert r["pid"]["pub /flexmpc/torque_command"] == 2         # plant, recorder
     with pytest.raises(L.LaunchError):
         L.graph_nodes("none")
+
+
+def test_expected_matches_of_the_composed_layout():
+    """Observer and controller in one process hand estimates and commands over in-process:
+    no subscription of theirs to each other's topic, the recorder still gets both."""
+    e = L.expected_matches("mpc", "realtime", layout="composed")
+    assert "sub /flexmpc/state_estimate" not in e["controller"]
+    assert "sub /flexmpc/torque_command" not in e["observer"]
+    assert e["observer"]["pub /flexmpc/state_estimate"] == 1    # the recorder
+    assert e["controller"]["pub /flexmpc/torque_command"] == 2  # plant, recorder
+    assert L.graph_processes("mpc", "composed") == {
+        "recorder": ("recorder",), L.COMPOSED: ("observer", "controller"), "plant": ("plant",)}
+    assert L.graph_processes("pid", "composed") == {
+        "recorder": ("recorder",), "pid": ("pid",), "plant": ("plant",)}
+    with pytest.raises(L.LaunchError, match="layout"):
+        L.graph_processes("mpc", "threads")
 
 
 def test_domain_leases_are_exclusive():

@@ -54,6 +54,10 @@ def add_arguments(p) -> None:
                    help="realtime mode: SCHED_FIFO priority of the node threads (plant N+2, "
                         "controllers N+1, recorder N) where permitted; 0: normal scheduling "
                         "(default 20)")
+    p.add_argument("--layout", choices=("composed", "processes"), default=None,
+                   help="MPC graph: observer and controller nodes composed in one process "
+                        "(the default) or each in its own process (the default with --inject: "
+                        "the faults kill or stop one of them)")
     from flexmpc_ros.ros.inject import CLI_CASES  # no rclpy there
 
     p.add_argument("--inject", default=None, metavar="CASE[@T_S]", action="append",
@@ -109,6 +113,7 @@ def run(args) -> int:
             scenario, mode=args.mode, bag=bag, overrides=overrides, domain_id=args.domain_id,
             discovery=args.discovery, connect_timeout_s=args.connect_timeout,
             log_dir=args.log_dir, rt_priority=args.rt_priority, on_started=injector,
+            layout=args.layout or ("processes" if injector is not None else "composed"),
         )
     except L.LaunchError as exc:
         print(f"flexmpc run: error: {exc}", file=sys.stderr)
@@ -135,6 +140,8 @@ def run(args) -> int:
         "bag": res.bag, "mode": res.mode, "controller": res.controller,
         "domain_id": res.domain_id, "wall_s": res.wall_s, "connect_s": res.connect_s,
         "steps_per_wall_s": res.steps_per_wall_s,
+        "cpu_cores": {k: round(v, 4) for k, v in res.cpu_cores.items()},
+        "cpu_cores_total": round(sum(res.cpu_cores.values()), 4),
     })
     for key in ("late_commands", "missed_commands", "watchdog_periods", "overruns",
                 "latency_median_us", "latency_p99_us"):

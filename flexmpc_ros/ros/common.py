@@ -345,30 +345,32 @@ class FlexNode(Node):
         """Release resources (files, a last diagnostics message)."""
 
 
-def run_node(factory: Callable[[], FlexNode], args: list[str] | None = None) -> int:
-    """Run one node in its own process until it finishes or SIGINT/SIGTERM arrives.
+def run_node(factory: Callable[[], FlexNode | tuple[FlexNode, ...]],
+             args: list[str] | None = None) -> int:
+    """Run one node, or several nodes composed in one process, until they finish or
+    SIGINT/SIGTERM arrives.
 
     Parameters
     ----------
     factory : callable
-        Builds the node (after ``rclpy.init``). A ``ValueError`` or ``OSError`` raised there is
-        a start failure: its message goes to stderr and the exit status is
-        :data:`EXIT_START_FAILURE`.
+        Builds the node, or a tuple of nodes that share this process and its executor (after
+        ``rclpy.init``). A ``ValueError`` or ``OSError`` raised there is a start failure: its
+        message goes to stderr and the exit status is :data:`EXIT_START_FAILURE`.
     args : list of str, optional
         Command-line arguments (``--ros-args ...``); default ``sys.argv``.
 
     Returns
     -------
     int
-        Exit status: the node's ``exit_code`` (0 unless it failed).
+        Exit status: the first nonzero ``exit_code`` of the nodes (0 unless one failed).
 
     Notes
     -----
     The process installs its own SIGINT/SIGTERM handlers (rclpy's are disabled with
-    ``SignalHandlerOptions.NO``): the first signal calls ``node.request_stop()`` and the loop
-    runs on until the node says ``finished`` (so the recorder can take what is still queued);
-    a second signal stops at once. The handler runs in the main thread, at most 0.1 s after
-    the signal (the executor returns to Python at least that often).
+    ``SignalHandlerOptions.NO``): the first signal calls ``request_stop()`` of every node and
+    the loop runs on until all of them say ``finished`` (so the recorder can take what is still
+    queued); a second signal stops at once. The handler runs in the main thread, at most 0.1 s
+    after the signal (the executor returns to Python at least that often).
     """
     import signal
 
@@ -380,43 +382,51 @@ def run_node(factory: Callable[[], FlexNode], args: list[str] | None = None) -> 
     except Exception as exc:  # noqa: BLE001 - rcl rejects the --ros-args: say why, exit nonzero
         print(f"{_prog()}: cannot start: {exc}", file=sys.stderr, flush=True)
         return EXIT_START_FAILURE
-    node: FlexNode | None = None
+    nodes: tuple[FlexNode, ...] = ()
     hits = {"n": 0}
 
     def on_signal(signum, _frame):
         hits["n"] += 1
-        if node is None or hits["n"] > 1:
+        if not nodes or hits["n"] > 1:
             raise KeyboardInterrupt
-        node.request_stop()
+        for n in nodes:
+            n.request_stop()
+
+    def exit_code() -> int:
+        return next((n.exit_code for n in nodes if n.exit_code), 0)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     rc = 0
     try:
         try:
-            node = factory()
+            made = factory()
+            nodes = made if isinstance(made, tuple) else (made,)
         except (ValueError, OSError) as exc:
             print(f"{_prog()}: cannot start: {exc}", file=sys.stderr, flush=True)
             return EXIT_START_FAILURE
         executor = EventsExecutor()
-        executor.add_node(node)
-        # what exists now lives as long as the node: keep it out of the collector's scans
+        for n in nodes:
+            executor.add_node(n)
+        # what exists now lives as long as the nodes: keep it out of the collector's scans
         # (shorter pauses in the 1 kHz loop)
         gc.freeze()
-        done = node.done_future
-        while rclpy.ok() and not done.done():
+        while rclpy.ok():
+            pending = [n for n in nodes if not n.finished]
+            if not pending:
+                break
             # the executor's own loop (cheaper per event than spin_once from Python); the
             # timeout hands control back so that a signal handler can run
-            executor.spin_until_future_complete(done, timeout_sec=0.1)
-        rc = node.exit_code
+            executor.spin_until_future_complete(pending[0].done_future, timeout_sec=0.1)
+        rc = exit_code()
     except (KeyboardInterrupt, ExternalShutdownException):
-        rc = node.exit_code if node is not None else 0
+        rc = exit_code()
     finally:
         try:
-            if node is not None:
+            for n in nodes:
                 try:
-                    node.close()
+                    n.close()
                 finally:
-                    node.destroy_node()
+                    n.destroy_node()
         finally:
             rclpy.try_shutdown()
             for s, h in old.items():

@@ -108,14 +108,18 @@ class ControllerNodeConfig:
 class ControllerBase(FlexNode):
     """What the MPC and PID nodes share: reference, safe command, parking, diagnostics."""
 
-    def _setup_common(self, input_topic: str):
+    def _setup_common(self, input_topic: str, local_input: bool = False, command_sink=None):
+        """Publisher, reference and input; ``local_input``: the input is handed to
+        :meth:`take_input` in-process (no subscription); ``command_sink(data)`` gets every
+        serialized command right after it is published."""
         self.cmd_codec = JointStateCodec(T.COMMAND_NAMES)
         qo = common.QOS_OVERRIDES()
         self.pub_cmd = self.create_publisher(
             JointState, T.TORQUE_COMMAND, pub_qos(T.TORQUE_COMMAND), qos_overriding_options=qo)
+        self._command_sink = command_sink
         self.reference = ReferenceInput(self, self._on_reference)
-        self.sub_in = self.create_subscription(
-            JointState, input_topic, self._on_input, qos(input_topic), raw=True,
+        self.sub_in = None if local_input else self.create_subscription(
+            JointState, input_topic, self.take_input, qos(input_topic), raw=True,
             qos_overriding_options=qo)
         self.input_topic = input_topic
         self.pending: bytes | None = None
@@ -136,8 +140,10 @@ class ControllerBase(FlexNode):
                                         clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _endpoints(self):
-        return endpoint_counts({T.TORQUE_COMMAND: self.pub_cmd},
-                               {self.input_topic: self.sub_in, T.REFERENCE: self.reference.sub})
+        subs = {T.REFERENCE: self.reference.sub}
+        if self.sub_in is not None:
+            subs[self.input_topic] = self.sub_in
+        return endpoint_counts({T.TORQUE_COMMAND: self.pub_cmd}, subs)
 
     # ------------------------------------------------------------------ flow
     def _on_reference(self) -> None:
@@ -145,7 +151,8 @@ class ControllerBase(FlexNode):
             data, self.pending = self.pending, None
             self._handle(data)
 
-    def _on_input(self, data: bytes) -> None:
+    def take_input(self, data: bytes) -> None:
+        """A serialized input (from the subscription, or handed over in-process)."""
         self.last_rx = time.monotonic()
         self.n_in += 1
         if self.reference.q_ref_rad is None and not self.realtime:
@@ -168,7 +175,10 @@ class ControllerBase(FlexNode):
             self.cfg = upd
 
     def _publish(self, stamp: int, tau: float) -> None:
-        self.pub_cmd.publish(self.cmd_codec.encode(stamp, None, None, [tau]))
+        data = self.cmd_codec.encode(stamp, None, None, [tau])
+        self.pub_cmd.publish(data)
+        if self._command_sink is not None:
+            self._command_sink(data)
         self.last_cmd = tau
         self.n_cmd += 1
         self.rate.tick()
@@ -223,9 +233,14 @@ class ControllerBase(FlexNode):
 
 
 class MpcNode(ControllerBase):
-    """The MPC controller node (module docstring)."""
+    """The MPC controller node (module docstring).
 
-    def __init__(self, **kwargs):
+    ``local_input`` and ``command_sink``: composed with the observer in one process
+    (:mod:`flexmpc_ros.ros.composed`), the estimates come in through :meth:`take_input` and
+    the commands also go to ``command_sink``.
+    """
+
+    def __init__(self, local_input: bool = False, command_sink=None, **kwargs):
         super().__init__("controller", **kwargs)
         from ..model.erls import ErlsModel
         from ..sim.closedloop import build_blocks
@@ -245,7 +260,7 @@ class MpcNode(ControllerBase):
         self.n_elastic = nominal.ndof - 1
         self.nx = blocks.observer.nstates
         self.est_codec = JointStateCodec(self.est_names)
-        self._setup_common(T.STATE_ESTIMATE)
+        self._setup_common(T.STATE_ESTIMATE, local_input, command_sink)
         self.n_plant_torque_plans = 0         # plans from the torque the plant reports
         self.status_counts: Counter[str] = Counter()
         self.iterations = Samples(5000)

@@ -54,9 +54,16 @@ from typing import Any
 from ..recording import topics as T
 from . import params as P
 from .common import MODES
+from .procstat import CpuMeter
 
 NODES = ("plant", "observer", "controller", "pid", "recorder")
 MODULES = {n: f"flexmpc_ros.ros.{n}_node" for n in NODES}
+#: the process that hosts the observer and the MPC nodes in the composed layout
+COMPOSED = "observer_controller"
+MODULES[COMPOSED] = "flexmpc_ros.ros.composed"
+#: how the MPC graph's nodes map onto processes: one process per node, or the observer and
+#: the controller composed in one (the default: one process and one middleware hop fewer)
+LAYOUTS = ("composed", "processes")
 
 
 class LaunchError(RuntimeError):
@@ -329,10 +336,13 @@ def yaml_value(v: Any) -> str:
     raise TypeError(f"cannot write a parameter of type {type(v).__name__}")
 
 
-def write_params_file(path: Path, values: Mapping[str, Any]) -> Path:
-    lines = ["/**:", "  ros__parameters:"]
-    for k, v in values.items():
-        lines.append(f"    {k}: {yaml_value(v)}")
+def write_params_file(path: Path, sections: Mapping[str, Mapping[str, Any]]) -> Path:
+    """A ``--params-file`` with one section per node name (any namespace: ``/**/<node>``)."""
+    lines = []
+    for node, values in sections.items():
+        lines += [f"/**/{node}:", "  ros__parameters:"]
+        for k, v in values.items():
+            lines.append(f"    {k}: {yaml_value(v)}")
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -476,7 +486,19 @@ def graph_nodes(controller: str) -> tuple[str, ...]:
     raise LaunchError(f"controller must be 'mpc' or 'pid', got {controller!r}")
 
 
-def expected_matches(controller: str, mode: str, topics: Iterable[str] | None = None):
+def graph_processes(controller: str, layout: str = "composed") -> dict[str, tuple[str, ...]]:
+    """Processes of a run in start order, each with the nodes it hosts."""
+    if layout not in LAYOUTS:
+        raise LaunchError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    nodes = graph_nodes(controller)
+    if controller == "mpc" and layout == "composed":
+        return {"recorder": ("recorder",), COMPOSED: ("observer", "controller"),
+                "plant": ("plant",)}
+    return {n: (n,) for n in nodes}
+
+
+def expected_matches(controller: str, mode: str, topics: Iterable[str] | None = None,
+                     layout: str = "processes"):
     """Matched-endpoint counts each node must report before the plant may start.
 
     Returns
@@ -490,6 +512,8 @@ def expected_matches(controller: str, mode: str, topics: Iterable[str] | None = 
     recorded = set(T.TOPIC_TYPES if topics is None else topics)
     sim = mode == "lockstep"
     ctrl = "controller" if controller == "mpc" else "pid"
+    # composed: the observer and the controller hand estimates and commands over in-process
+    local = controller == "mpc" and layout == "composed"
     pubs: dict[str, list[str]] = {
         T.MEASUREMENT: ["plant"], T.PLANT_STATE: ["plant"], T.APPLIED_COMMAND: ["plant"],
         T.TORQUE_COMMAND: [ctrl], T.REFERENCE: ["launcher"],
@@ -499,9 +523,10 @@ def expected_matches(controller: str, mode: str, topics: Iterable[str] | None = 
     subs: dict[str, list[str]] = {
         T.MEASUREMENT: ["observer"] if controller == "mpc" else ["pid"],
         T.PLANT_STATE: [], T.APPLIED_COMMAND: [],
-        T.TORQUE_COMMAND: ["plant"] + (["observer"] if controller == "mpc" else []),
+        T.TORQUE_COMMAND: ["plant"] + (["observer"] if controller == "mpc" and not local
+                                       else []),
         T.REFERENCE: [ctrl],
-        T.STATE_ESTIMATE: ["controller"] if controller == "mpc" else [],
+        T.STATE_ESTIMATE: ["controller"] if controller == "mpc" and not local else [],
         T.CLOCK: ([n for n in graph_nodes(controller) if n != "plant"] if sim else []),
     }
     for t in recorded:
@@ -513,9 +538,10 @@ def expected_matches(controller: str, mode: str, topics: Iterable[str] | None = 
         "pid": [T.TORQUE_COMMAND], "recorder": [],
     }
     reported_sub = {
-        "plant": [T.TORQUE_COMMAND], "observer": [T.MEASUREMENT, T.TORQUE_COMMAND],
-        "controller": [T.STATE_ESTIMATE, T.REFERENCE], "pid": [T.MEASUREMENT, T.REFERENCE],
-        "recorder": sorted(recorded),
+        "plant": [T.TORQUE_COMMAND],
+        "observer": [T.MEASUREMENT] + ([] if local else [T.TORQUE_COMMAND]),
+        "controller": ([] if local else [T.STATE_ESTIMATE]) + [T.REFERENCE],
+        "pid": [T.MEASUREMENT, T.REFERENCE], "recorder": sorted(recorded),
     }
     for node in out:
         for t in reported_pub[node]:
@@ -663,6 +689,8 @@ class RunResult:
     plant_status: dict = field(default_factory=dict)
     fault: str | None = None  # the plant's fault (dead point ...) when the run ended early
     notes: list[str] = field(default_factory=list)
+    #: cores used by each node process while the plant ran (CPU time / wall time)
+    cpu_cores: dict[str, float] = field(default_factory=dict)
 
     @property
     def steps_per_wall_s(self) -> float | None:
@@ -685,6 +713,7 @@ def run_graph(
     extra_metadata: Mapping[str, Any] | None = None,
     on_started=None,
     rt_priority: int | None = None,
+    layout: str = "composed",
 ) -> RunResult:
     """Start the graph for ``scenario``, run it to the end, stop it; see the module docstring.
 
@@ -714,6 +743,9 @@ def run_graph(
         Realtime mode: run the nodes' threads with SCHED_FIFO at this priority (plant +2,
         controllers +1, recorder +0), as a realtime deployment would; None or 0: normal
         scheduling. Failure to set it (no permission) is reported in ``RunResult.notes``.
+    layout : {"composed", "processes"}
+        MPC graph: the observer and the controller in one process (:mod:`.composed`) or each
+        in its own (what the fault injector's kills and stops of one of them need).
 
     Returns
     -------
@@ -729,7 +761,7 @@ def run_graph(
     if discovery not in ("localhost", "subnet", "env"):
         raise LaunchError(f"discovery must be localhost, subnet or env, got {discovery!r}")
     overrides = list(overrides)
-    nodes = graph_nodes(scenario.controller)
+    processes = graph_processes(scenario.controller, layout)
     if mode == "realtime" and scenario.controller == "mpc" and not any(
             name == "mpc.delay_steps" for _n, name, _v in overrides):
         # the realtime plant applies a command from its next tick: let the MPC know
@@ -766,17 +798,18 @@ def run_graph(
         # the launcher's participant first: discovery then finds every node as it comes up
         stamp = 0 if mode == "lockstep" else time.time_ns()
         launcher = _Launcher(lease.domain_id, discovery, scenario.q_ref_rad, stamp)
-        for name in nodes:
-            values = node_parameters(scenario, name, mode, str(bag), overrides, metadata)
-            pfile = write_params_file(logs / f"{name}.params.yaml", values)
-            argv = [python, "-m", MODULES[name], "--ros-args", "--params-file", str(pfile)]
+        for pname, hosted in processes.items():
+            sections = {n: node_parameters(scenario, n, mode, str(bag), overrides, metadata)
+                        for n in hosted}
+            pfile = write_params_file(logs / f"{pname}.params.yaml", sections)
+            argv = [python, "-m", MODULES[pname], "--ros-args", "--params-file", str(pfile)]
             for n, key, value in overrides:
-                if n == name and key.startswith("qos_overrides."):
+                if n in hosted and key.startswith("qos_overrides."):
                     argv += ["-p", f"{key}:={value}"]
-            procs.start(name, argv)
+            procs.start(pname, argv)
 
         # ---- wait until connected
-        expected = expected_matches(scenario.controller, mode)
+        expected = expected_matches(scenario.controller, mode, layout=layout)
         t0 = time.monotonic()
         while True:
             launcher.spin(0.05)
@@ -803,6 +836,8 @@ def run_graph(
             _check_alive(procs, "at start")
             raise LaunchError(f"plant did not start: {message}; logs in {logs}")
         t_run = time.monotonic()
+        cpu = CpuMeter({p.name: p.pid for p in procs.procs.values()})
+        cpu.sample()
         if on_started is not None:
             on_started(procs)
 
@@ -812,6 +847,7 @@ def run_graph(
         recorder_failed = False
         while plant.poll() is None:
             launcher.spin(0.1)
+            cpu.sample()
             others = [p for p in procs.exited() if p.name not in ("plant", "recorder")]
             if others:
                 _check_alive(procs, "during the run", only=[p.name for p in others])
@@ -837,7 +873,7 @@ def run_graph(
         plant_status = dict(launcher.status.get("plant", {}).get("values", {}))
 
         # ---- stop: controllers first, the recorder last (it drains and closes the file)
-        codes = procs.stop([n for n in nodes if n not in ("plant", "recorder")], grace_s=5.0)
+        codes = procs.stop([n for n in processes if n not in ("plant", "recorder")], grace_s=5.0)
         codes.update(procs.stop(["recorder"], grace_s=10.0))
         codes["plant"] = 0 if plant.poll() == EXIT_PLANT_FAULT else plant.poll()
         if codes.get("recorder") != 0:
@@ -857,7 +893,7 @@ def run_graph(
         return RunResult(str(bag), lease.domain_id, mode, scenario.controller, wall_s,
                          connect_s, codes, str(logs), plant_status,
                          plant_status.get("fault") if plant.poll() == EXIT_PLANT_FAULT else None,
-                         notes)
+                         notes, cpu.cores())
     finally:
         procs.stop_all()
         if launcher is not None:
@@ -870,7 +906,7 @@ def run_graph(
 
 
 #: SCHED_FIFO priority offsets above ``rt_priority`` per node (the control path first).
-RT_OFFSETS = {"plant": 2, "controller": 1, "observer": 1, "pid": 1, "recorder": 0}
+RT_OFFSETS = {"plant": 2, "controller": 1, "observer": 1, COMPOSED: 1, "pid": 1, "recorder": 0}
 
 
 def set_realtime_priority(procs: ProcessSet, base: int) -> list[str]:

@@ -101,10 +101,22 @@ class ObserverNodeConfig:
 
 
 class ObserverNode(FlexNode):
-    """Kalman observer node (module docstring)."""
+    """Kalman observer node (module docstring).
 
-    def __init__(self, **kwargs):
+    Parameters
+    ----------
+    estimate_sink : callable, optional
+        Composed with the controller in one process (:mod:`flexmpc_ros.ros.composed`): each
+        serialized estimate is handed to ``estimate_sink(data)`` before it is published, so the
+        controller answers without a middleware hop.
+    local_commands : bool
+        Composed: the controller hands its commands to :meth:`take_command`; no
+        ``/flexmpc/torque_command`` subscription.
+    """
+
+    def __init__(self, estimate_sink=None, local_commands: bool = False, **kwargs):
         super().__init__("observer", **kwargs)
+        self._sink = estimate_sink
         from ..model.erls import ErlsModel
         from ..sim.closedloop import build_blocks
 
@@ -132,8 +144,8 @@ class ObserverNode(FlexNode):
         self.sub_meas = self.create_subscription(
             JointState, T.MEASUREMENT, self._on_measurement, qos(T.MEASUREMENT), raw=True,
             qos_overriding_options=qo)
-        self.sub_cmd = self.create_subscription(
-            JointState, T.TORQUE_COMMAND, self._on_command, qos(T.TORQUE_COMMAND), raw=True,
+        self.sub_cmd = None if local_commands else self.create_subscription(
+            JointState, T.TORQUE_COMMAND, self.take_command, qos(T.TORQUE_COMMAND), raw=True,
             qos_overriding_options=qo)
 
         self.commands: OrderedDict[int, float] = OrderedDict()
@@ -154,10 +166,12 @@ class ObserverNode(FlexNode):
         self.rate = RateMeter()
         self.step_time = Samples(2000)
         self._last_report: dict[str, int] = {}
+        subs = {T.MEASUREMENT: self.sub_meas}
+        if self.sub_cmd is not None:
+            subs[T.TORQUE_COMMAND] = self.sub_cmd
         self.diagnostics = Diagnostics(
             self, self._status, self.cfg.diagnostics_period_s,
-            endpoint_counts({T.STATE_ESTIMATE: self.pub_est},
-                            {T.MEASUREMENT: self.sub_meas, T.TORQUE_COMMAND: self.sub_cmd}))
+            endpoint_counts({T.STATE_ESTIMATE: self.pub_est}, subs))
         self._timer = self.create_timer(0.01, self._on_timer,
                                         clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
@@ -165,7 +179,8 @@ class ObserverNode(FlexNode):
             f"{scenario.control_dt_s * 1e3:g} ms")
 
     # ------------------------------------------------------------------ inputs
-    def _on_command(self, data: bytes) -> None:
+    def take_command(self, data: bytes) -> None:
+        """A serialized torque command (from the subscription, or handed over in-process)."""
         try:
             m = self.cmd_codec.decode(data)
         except CdrError:
@@ -266,8 +281,10 @@ class ObserverNode(FlexNode):
                 self.n_invalid += 1
         d = content.state_estimate(stamp, self.nominal, self.observer)
         self._effort[0] = tau_plant
-        self.pub_est.publish(self.est_codec.encode(stamp, d["position"], d["velocity"],
-                                                   self._effort))
+        data = self.est_codec.encode(stamp, d["position"], d["velocity"], self._effort)
+        if self._sink is not None:
+            self._sink(data)                # the controller answers first, then the topic
+        self.pub_est.publish(data)
         self.step_time.add(time.perf_counter() - t0)
         self.stamps.append(stamp)
         self.n_meas += 1
