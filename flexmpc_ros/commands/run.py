@@ -98,6 +98,9 @@ def run(args) -> int:
 
         if args.mode != "realtime":
             parser.error("--inject needs --mode realtime")
+        if args.layout == "composed":
+            parser.error("--inject needs --layout processes (it kills and stops the observer "
+                         "and the controller one at a time)")
         try:
             faults = I.parse_injects(args.inject, scenario.duration_s, args.controller)
         except ValueError as exc:
@@ -113,7 +116,7 @@ def run(args) -> int:
             scenario, mode=args.mode, bag=bag, overrides=overrides, domain_id=args.domain_id,
             discovery=args.discovery, connect_timeout_s=args.connect_timeout,
             log_dir=args.log_dir, rt_priority=args.rt_priority, on_started=injector,
-            layout=args.layout or ("processes" if injector is not None else "composed"),
+            layout=args.layout,
         )
     except L.LaunchError as exc:
         print(f"flexmpc run: error: {exc}", file=sys.stderr)

@@ -463,6 +463,9 @@ class FaultEvent:
 class FaultInjector:
     """``on_started`` hook of :func:`~flexmpc_ros.ros.launcher.run_graph` running ``faults``.
 
+    It kills, stops and restarts the observer and the controller one at a time, so the graph
+    it runs in has each node in its own process (``layout``).
+
     Parameters
     ----------
     faults : list of Fault
@@ -481,6 +484,7 @@ class FaultInjector:
     def __init__(self, faults, rt_priority: int | None = None, ready_timeout_s: float = 20.0,
                  cpu_window_s: float = 1.0, restart_rt: bool = True):
         self.faults = sorted(faults, key=lambda f: f.at_s)
+        self.layout = "processes"
         self.rt_priority = rt_priority
         self.ready_timeout_s = ready_timeout_s
         self.restart_rt = restart_rt

@@ -713,7 +713,7 @@ def run_graph(
     extra_metadata: Mapping[str, Any] | None = None,
     on_started=None,
     rt_priority: int | None = None,
-    layout: str = "composed",
+    layout: str | None = None,
 ) -> RunResult:
     """Start the graph for ``scenario``, run it to the end, stop it; see the module docstring.
 
@@ -743,9 +743,10 @@ def run_graph(
         Realtime mode: run the nodes' threads with SCHED_FIFO at this priority (plant +2,
         controllers +1, recorder +0), as a realtime deployment would; None or 0: normal
         scheduling. Failure to set it (no permission) is reported in ``RunResult.notes``.
-    layout : {"composed", "processes"}
+    layout : {"composed", "processes"}, optional
         MPC graph: the observer and the controller in one process (:mod:`.composed`) or each
-        in its own (what the fault injector's kills and stops of one of them need).
+        in its own. Default: what ``on_started`` asks for in its ``layout`` attribute (the
+        fault injector kills and stops one of them: ``processes``), else ``composed``.
 
     Returns
     -------
@@ -761,6 +762,8 @@ def run_graph(
     if discovery not in ("localhost", "subnet", "env"):
         raise LaunchError(f"discovery must be localhost, subnet or env, got {discovery!r}")
     overrides = list(overrides)
+    if layout is None:
+        layout = getattr(on_started, "layout", "composed")
     processes = graph_processes(scenario.controller, layout)
     if mode == "realtime" and scenario.controller == "mpc" and not any(
             name == "mpc.delay_steps" for _n, name, _v in overrides):
