@@ -69,7 +69,11 @@ def write_inprocess_run(path: Path, *, n: int = 400, dt_s: float = 5e-3, metadat
 
 
 def write_realtime_run(path: Path, *, diag_values=None) -> dict:
-    """200 plant ticks of 1 ms with known holes, a lost tick, late and slow commands."""
+    """200 plant ticks of 1 ms with known holes, a lost tick, late and slow commands.
+
+    Written as recordings were before plant_state carried the applied command: with an
+    ``/flexmpc/applied_command`` topic of its own (the reader still takes those)."""
+    old_names = T.PLANT_STATE_NAMES[:-1]
     n, t0 = 200, 10**9
     t, q, u10, tau = _hand_made_response(n, 1e-3)
     drop_all, drop_meas, drop_ps = {100}, {10, 20, 30}, {40}
@@ -78,6 +82,7 @@ def write_realtime_run(path: Path, *, diag_values=None) -> dict:
     ages[50:55] = 3e-3  # commands three ticks old
     latency_us = []
     with BagWriter(path) as bag:
+        bag.add_topic(T.APPLIED_COMMAND, T.JOINT_STATE)
         bag.add_run_metadata({"controller": "mpc", "fc_hz": 1000.0, "mode": "realtime"})
         bag.write(T.REFERENCE, M.joint_state(t0, T.COMMAND_NAMES, [0.5]), t0)
         for k in range(n):
@@ -92,11 +97,11 @@ def write_realtime_run(path: Path, *, diag_values=None) -> dict:
                 bag.write(T.TORQUE_COMMAND, M.joint_state(ns, T.COMMAND_NAMES, effort=[tau[k]]),
                           ns + lat * 1000)
             if k not in drop_ps:
-                pos = np.zeros(len(T.PLANT_STATE_NAMES))
-                pos[0], pos[T.PLANT_STATE_NAMES.index("u10_local")] = q[k], u10[k]
-                eff = np.zeros(len(T.PLANT_STATE_NAMES))
+                pos = np.zeros(len(old_names))
+                pos[0], pos[old_names.index("u10_local")] = q[k], u10[k]
+                eff = np.zeros(len(old_names))
                 eff[0] = tau[k]
-                bag.write(T.PLANT_STATE, M.joint_state(ns, T.PLANT_STATE_NAMES, pos, (), eff),
+                bag.write(T.PLANT_STATE, M.joint_state(ns, old_names, pos, (), eff),
                           ns + 60_000)
             bag.write(T.APPLIED_COMMAND,
                       M.joint_state(ns, T.COMMAND_NAMES, [ages[k]], effort=[tau[k]]), ns + 70_000)

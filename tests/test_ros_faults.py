@@ -19,7 +19,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from flexmpc_ros.recording import topics as T  # noqa: E402
 from flexmpc_ros.recording.reader import read_run  # noqa: E402
 from flexmpc_ros.ros import launcher as L  # noqa: E402
-from flexmpc_ros.ros.codec import JointStateCodec  # noqa: E402
+from flexmpc_ros.ros.codec import JointStateCodec, decode_joint_state  # noqa: E402
 from flexmpc_ros.ros.common import qos  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -218,25 +218,25 @@ def test_run_reports_a_node_that_fails_to_start(tmp_path):
 class FakeController:
     """Answers each measurement with a scripted list of raw commands."""
 
-    def __init__(self, graph, script):
+    def __init__(self, graph, script, mode="lockstep"):
         self.codec = JointStateCodec(T.COMMAND_NAMES)
         self.meas = JointStateCodec(T.MEASUREMENT_NAMES)
         self.pub = graph.node.create_publisher(JointState, T.TORQUE_COMMAND,
-                                               qos(T.TORQUE_COMMAND))
+                                               qos(T.TORQUE_COMMAND, mode=mode))
         self.script = script
         self.k = 0
         self.applied: list[tuple[int, float, float]] = []
         self.status: dict = {}
         graph.node.create_subscription(JointState, T.MEASUREMENT, self.on_meas,
-                                       qos(T.MEASUREMENT), raw=True)
-        graph.node.create_subscription(JointState, T.APPLIED_COMMAND, self.on_applied,
-                                       qos(T.APPLIED_COMMAND, depth=10000), raw=True)
+                                       qos(T.MEASUREMENT, mode=mode), raw=True)
+        graph.node.create_subscription(JointState, T.PLANT_STATE, self.on_state,
+                                       qos(T.PLANT_STATE, depth=10000, mode=mode), raw=True)
         from diagnostic_msgs.msg import DiagnosticArray
 
         graph.node.create_subscription(DiagnosticArray, T.DIAGNOSTICS, self.on_diag, 100)
 
     def start_plant(self, graph) -> None:
-        graph.trigger_plant(lambda: self.status, {f"pub {T.APPLIED_COMMAND}": 1,
+        graph.trigger_plant(lambda: self.status, {f"pub {T.PLANT_STATE}": 1,
                                                   f"pub {T.MEASUREMENT}": 1,
                                                   f"sub {T.TORQUE_COMMAND}": 1}, [self.pub])
 
@@ -252,9 +252,13 @@ class FakeController:
             self.pub.publish(msg)
         self.k += 1
 
-    def on_applied(self, data):
-        d = JointStateCodec(T.COMMAND_NAMES).decode(data)
-        self.applied.append((d.stamp_ns, float(d.effort[0]), float(d.position[0])))
+    def on_state(self, data):
+        """The command the plant applies from this tick (plant_state's last joint)."""
+        d = decode_joint_state(data)
+        if d.names[-1] != T.COMMAND_JOINT:
+            raise AssertionError(f"plant_state ends with {d.names[-1]!r}, not the command")
+        if math.isfinite(d.effort[-1]):          # not the final state (no period after it)
+            self.applied.append((d.stamp_ns, float(d.effort[-1]), float(d.position[-1])))
 
     def on_diag(self, msg):
         for st in msg.status:
@@ -322,7 +326,7 @@ def test_realtime_watchdog_applies_zero_torque(graph):
     def script(k, stamp, c):
         return [c.encode(stamp, None, None, [0.05])] if k < stop_at else []
 
-    fake = FakeController(graph, script)
+    fake = FakeController(graph, script, mode="realtime")
     plant = graph.start("plant_node", "mode:=realtime", f"duration_s:={n_ticks / 1000}",
                         f"watchdog_s:={watchdog_s}", "on_missing_command:=zero",
                         "start:=trigger")

@@ -66,8 +66,9 @@ def test_lockstep_mpc_topics_and_counts(lockstep_mpc):
     assert counts[T.MEASUREMENT] == n
     assert counts[T.STATE_ESTIMATE] == n
     assert counts[T.TORQUE_COMMAND] == n
-    assert counts[T.APPLIED_COMMAND] == n
+    assert T.APPLIED_COMMAND not in counts        # the applied command is in plant_state
     assert counts[T.PLANT_STATE] == n + 1          # the final state too
+    assert np.isfinite(run.joint(T.APPLIED_COMMAND).effort[:n, 0]).all()
     assert counts[T.CLOCK] == n
     assert counts[T.REFERENCE] == 1
     assert counts[T.DIAGNOSTICS] > 0
@@ -114,7 +115,7 @@ def test_realtime_mpc_keeps_deadlines(tmp_path_factory):
     res, run = _run(tmp_path_factory, sc, mode="realtime", rt_priority=20)  # as flexmpc run
     m = run_metrics(run)
     counts = {t: info.count for t, info in run.topics.items()}
-    assert counts[T.APPLIED_COMMAND] == sc.n_plant_steps
+    assert len(run.joint(T.APPLIED_COMMAND)) == counts[T.PLANT_STATE] == sc.n_plant_steps
     assert counts[T.MEASUREMENT] == sc.n_plant_steps
     assert m["messages_lost"] == 0
     assert m["on_time_fraction"] >= TOL["realtime_on_time_min"], m

@@ -274,8 +274,20 @@ def realtime_metrics(run: RunData, *, on_time_tol_ticks: float = 0.5) -> dict:
         out["late_commands"] = late_recorder
         out["late_commands_source"] = "recorder_latency"
 
-    # lost messages
-    present = [run.joint(t) for t in PER_TICK_TOPICS if len(run.joint(t))]
+    out.update(lost_messages(run, tick_s, ts_s))
+    return out
+
+
+def lost_messages(run: RunData, tick_s: float | None, ts_s: float | None,
+                  gaps_are_losses: bool = False) -> dict:
+    """``messages_lost`` (``_holes``, ``_reported``) and ``plant_tick_gaps`` of a recording
+    (definitions in the module docstring). ``gaps_are_losses``: a lockstep plant cannot
+    overrun, so ticks missing on every per-tick topic were lost by the recorder (each counted
+    once per per-tick topic)."""
+    out: dict = {}
+    meas = run.joint(MEASUREMENT)
+    # the topics recorded as such (a newer recording's applied command is in plant_state)
+    present = [run.joints[t] for t in PER_TICK_TOPICS if len(run.joints.get(t, ()))]
     holes = 0
     gaps = 0
     if present:
@@ -293,6 +305,8 @@ def realtime_metrics(run: RunData, *, on_time_tol_ticks: float = 0.5) -> dict:
         rel = (union - m_st[0]).astype(np.float64) / NS_PER_S / ts_s
         on_grid = union[(rel >= 0) & (np.abs(rel - np.round(rel)) < 1e-6)]
         holes += int(np.setdiff1d(on_grid, m_st).size)
+    if gaps_are_losses:
+        holes += gaps * len(present)
     reported = _diag_values(run, "recorder", "messages_lost")
     out["messages_lost"] = int(max(holes, max(reported) if reported else 0))
     out["messages_lost_holes"] = holes
@@ -332,6 +346,11 @@ def run_metrics(run: RunData, *, on_time_tol_ticks: float = 0.5) -> dict:
     })
     if run.metadata.get("mode") == "realtime":
         out.update(realtime_metrics(run, on_time_tol_ticks=on_time_tol_ticks))
+    elif run.metadata.get("transport") == "ros2":
+        # lockstep over ROS 2: the loop waits for every command, the recorder does not
+        tick_s = _median_spacing_s(run.joint(PLANT_STATE).stamp_ns)
+        out.update(lost_messages(run, tick_s, control_period_s(run) or tick_s,
+                                 gaps_are_losses=True))
     for k, v in run_parameters(run).items():
         out.setdefault(k, v)
     return out

@@ -18,6 +18,17 @@ def add_arguments(p) -> None:
                    help="simulated time compared against the reference integration [s] "
                         "(the reference is slow: ~1 min per simulated second)")
     p.add_argument("--repeats", type=int, default=3, help="timing repeats (median reported)")
+    p.add_argument("--graph", action="store_true",
+                   help="also the ROS 2 figures: the middleware floor (a bare two-process relay), "
+                        "then the realtime MPC graph for --graph-duration s (CPU per process per "
+                        "1 ms period, latency as a ratio to the floor), then a lockstep run")
+    p.add_argument("--graph-duration", type=float, default=10.0, metavar="S",
+                   help="realtime graph run length with --graph (default 10 s)")
+    p.add_argument("--load", type=int, default=0, metavar="N",
+                   help="with --graph: N busy processes at normal priority beside the graph "
+                        "(2 on this machine: one per core)")
+    p.add_argument("--graph-only", action="store_true",
+                   help="skip the in-process figures (plant, control step, accuracy)")
 
 
 def _log(msg: str) -> None:
@@ -111,8 +122,15 @@ def run(args) -> int:
         print("flexmpc bench: error: --accuracy-horizon must be > 0 and --repeats >= 1",
               file=sys.stderr)
         return 2
+    if args.load < 0 or not args.graph_duration > 0:
+        print("flexmpc bench: error: --load must be >= 0 and --graph-duration > 0",
+              file=sys.stderr)
+        return 2
+    t_start = time.perf_counter()
     out = {"machine": {"python": platform.python_version(), "platform": platform.platform(),
                        "cpus": __import__("os").cpu_count()}}
+    if args.graph_only:
+        return _graph_part(args, out, t_start)
     _log("S0 torque profile (in-process MPC run) ...")
     taus, _ = s0_torque_profile()
     _log("plant speed ...")
@@ -127,10 +145,44 @@ def run(args) -> int:
     out["targets"] = {k: {"op": op, "value": v,
                           "met": bool(out[k] >= v if op == ">=" else out[k] <= v)}
                       for k, (op, v) in targets.items()}
+    if args.graph:
+        return _graph_part(args, out, t_start)
+    return _emit(args, out, t_start)
+
+
+def _graph_part(args, out: dict, t_start: float) -> int:
+    from flexmpc_ros.ros.graphbench import graph_budget
+
+    g = graph_budget(args.graph_duration, load=args.load, log=_log)
+    out["graph"] = g
+    for k, t in g["targets"].items():
+        out.setdefault("targets", {})[f"graph.{k}"] = t
+        out[f"graph.{k}"] = g.get(k)
+    return _emit(args, out, t_start)
+
+
+def _emit(args, out: dict, t_start: float) -> int:
+    out["bench_wall_s"] = time.perf_counter() - t_start
     if args.json:
         emit_json(out)
-    else:
-        for k, t in out["targets"].items():
-            print(f"{k:28s} {out[k]:12.4g}   target {t['op']} {t['value']:g}   "
-                  f"{'met' if t['met'] else 'NOT met'}")
+        return 0
+    for k, t in out.get("targets", {}).items():
+        v = out.get(k)
+        shown = f"{v:12.4g}" if isinstance(v, (int, float)) and v is not None else f"{v!s:>12}"
+        print(f"{k:36s} {shown}   target {t['op']} {t['value']:g}   "
+              f"{'met' if t['met'] else 'NOT met'}")
+    g = out.get("graph")
+    if g:
+        fl = g["floor"]
+        print(f"floor (bare relay, best effort): round trip median {fl['rtt_median_us']:.0f} us,"
+              f" p99 {fl['rtt_p99_us']:.0f} us; CPU per 1 ms period: "
+              + ", ".join(f"{k} {v:.3f} ms" for k, v in fl["cpu_cores"].items()))
+        print("graph CPU per 1 ms period: "
+              + ", ".join(f"{k} {v:.3f} ms" for k, v in g["cpu_cores"].items())
+              + f"; total {g['graph_cpu_cores']:.3f} ms")
+        print(f"graph latency median {g['latency_median_us']:.0f} us "
+              f"({g['latency_ratio_to_floor']:.2f} x the floor's round trip), p99 "
+              f"{g['latency_p99_us']:.0f} us; on time {g['on_time_fraction']:.4f}; lost "
+              f"{g['messages_lost']}; node steps {g['node_step_times_us']}")
+    print(f"bench took {out['bench_wall_s']:.1f} s")
     return 0

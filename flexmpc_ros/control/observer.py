@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
+import numba
 import numpy as np
 import scipy.linalg
 
@@ -198,6 +199,54 @@ class ObserverConfig:
                 f"ObserverConfig.disturbance must be one of {DISTURBANCE_MODELS}, "
                 f"got {self.disturbance!r}"
             )
+
+
+@numba.njit(cache=True, nogil=True)
+def _kalman_update(A, B, C, D, L, x, u, y, use_y, from_prior, x_out, innov):
+    """One current-estimator period on arrays (compiled: small products in numpy cost more in
+    call overhead than in arithmetic). Returns 0: corrected with ``y``; 1: predict only; 2:
+    the prediction is not finite (``x_out`` untouched).
+
+    ``from_prior``: ``x`` is already the prior (the first step after a reset)."""
+    n = x.shape[0]
+    m = u.shape[0]
+    p = innov.shape[0]
+    prior = np.empty(n)
+    if from_prior:
+        prior[:] = x
+    else:
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += A[i, j] * x[j]
+            for j in range(m):
+                s += B[i, j] * u[j]
+            prior[i] = s
+    for i in range(n):
+        if not math.isfinite(prior[i]):
+            return 2
+    if use_y:
+        for i in range(p):
+            s = y[i]
+            for j in range(n):
+                s -= C[i, j] * prior[j]
+            for j in range(m):
+                s -= D[i, j] * u[j]
+            innov[i] = s
+        ok = True
+        new = np.empty(n)
+        for i in range(n):
+            s = prior[i]
+            for j in range(p):
+                s += L[i, j] * innov[j]
+            new[i] = s
+            if not math.isfinite(s):
+                ok = False
+        if ok:
+            x_out[:] = new
+            return 0
+    x_out[:] = prior
+    return 1
 
 
 def _finite(v: np.ndarray) -> bool:
@@ -406,6 +455,11 @@ class KalmanObserver:
         aug = self.augmented
         self._A, self._B, self._C, self._D, self._L = aug.A, aug.B, aug.C, aug.D, L
         self._m, self._p = aug.ninputs, aug.noutputs
+        self._y_none = np.zeros(self._p)
+        # compile (or load from numba's cache) the update now, not in the first period
+        _kalman_update(self._A, self._B, self._C, self._D, self._L, np.zeros(aug.nstates),
+                       np.zeros(self._m), self._y_none, True, False, np.empty(aug.nstates),
+                       np.empty(self._p))
         self.spectral_radius = rho
         self.reset()
 
@@ -494,6 +548,8 @@ class KalmanObserver:
 
     def _input(self, u_prev) -> np.ndarray:
         m = self._m
+        if m == 1 and type(u_prev) is float:        # the common case, without conversions
+            return np.array((u_prev,))
         u = np.asarray(u_prev, dtype=float).reshape(-1) if np.ndim(u_prev) <= 1 else None
         if u is None or u.shape[0] != m:
             raise ValueError(f"u_prev must be a scalar or shape ({m},), got {np.shape(u_prev)}")
@@ -552,26 +608,19 @@ class KalmanObserver:
         return self._advance(u, None)
 
     def _advance(self, u: np.ndarray, y: np.ndarray | None) -> np.ndarray:
-        with np.errstate(over="ignore", invalid="ignore"):
-            if self._prior_pending:
-                prior = self._x.copy()
-            else:
-                prior = self._A @ self._x + self._B @ u
-            prior_ok = _finite(prior)
-            x_new = None
-            if y is not None and prior_ok:
-                innovation = y - self._C @ prior - self._D @ u
-                x_new = prior + self._L @ innovation
-                if not _finite(x_new):
-                    x_new = None
+        x_new = np.empty(self._x.shape[0])
+        innovation = np.empty(self._p)
+        code = _kalman_update(self._A, self._B, self._C, self._D, self._L, self._x, u,
+                              self._y_none if y is None else y, y is not None,
+                              self._prior_pending, x_new, innovation)
         self._prior_pending = False
-        if x_new is not None:
+        if code == 0:
             self._x = x_new
             self.last_innovation = innovation
             self.last_step_predict_only = False
         else:
-            if prior_ok:
-                self._x = prior
+            if code == 1:
+                self._x = x_new
             self.last_innovation = np.full(self._p, np.nan)
             self.last_step_predict_only = True
             self.n_predict_only += 1

@@ -417,20 +417,25 @@ class ErlsModel:
         return Mb, Db, Kb, out[:, 3 * n + 2].copy()
 
     # ------------------------------------------------------------------ outputs
+    def midspan_local(self, x: np.ndarray) -> tuple[float, float]:
+        """``(u9_local, u10_local)``: the follower mid-span displacement in the follower's
+        frame [m], axial ``cos(th3) u9 + sin(th3) u10`` and transverse ``-sin(th3) u9 +
+        cos(th3) u10``."""
+        _, _, u, q = self.split(x)
+        th3 = self.angles(q).th[FOLLOWER]
+        c, s = math.cos(th3), math.sin(th3)
+        u9, u10 = u[self.i_u9], u[self.i_u10]
+        return c * u9 + s * u10, -s * u9 + c * u10
+
     def u_local(self, x: np.ndarray, name: str = "u10") -> float:
         """Displacement of the follower mid-span in the follower's frame [m].
 
         ``name="u10"``: transverse, ``-sin(th3) u9 + cos(th3) u10``; ``name="u9"``: axial.
         """
-        _, _, u, q = self.split(x)
-        th3 = self.angles(q).th[FOLLOWER]
-        c, s = math.cos(th3), math.sin(th3)
-        u9, u10 = u[self.i_u9], u[self.i_u10]
-        if name == "u10":
-            return -s * u9 + c * u10
-        if name == "u9":
-            return c * u9 + s * u10
-        raise ValueError(f"name must be 'u9' or 'u10', got {name!r}")
+        if name not in ("u9", "u10"):
+            raise ValueError(f"name must be 'u9' or 'u10', got {name!r}")
+        u9l, u10l = self.midspan_local(x)
+        return u10l if name == "u10" else u9l
 
     def hub_angle(self, x: np.ndarray) -> float:
         """Crank angle at the motor, what the encoder reads: ``q + uA`` [rad]."""

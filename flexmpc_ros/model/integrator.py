@@ -85,9 +85,9 @@ class FrozenTangentIntegrator:
 
     Attributes
     ----------
-    last_outputs : ndarray, shape ``(2,)`` or None
-        ``[q_encoder, u10_local]`` at the state the last compiled step returned (None after a
-        numpy step): the kernel has them at no extra cost.
+    last_outputs : ndarray, shape ``(3,)`` or None
+        ``[q_encoder, u10_local, u9_local]`` at the state the last compiled step returned
+        (None after a numpy step): the kernel has them at no extra cost.
     """
 
     def __init__(self, model: ErlsModel, n_frozen: int = 1, n_sub: int = 2,

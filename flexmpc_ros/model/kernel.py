@@ -3,7 +3,8 @@ r"""Compiled step of the plant emulator (numba).
 :class:`CompiledStep` runs one call of :meth:`FrozenTangentIntegrator.step
 <flexmpc_ros.model.integrator.FrozenTangentIntegrator.step>` (predictor, frozen ERLS
 coefficients at the mid-interval point, corrector, Pade (3, 4) sub-steps) as one compiled
-function, and also returns the plant's outputs ``[q_encoder, u10_local]`` at the new state. It
+function, and also returns the plant's outputs ``[q_encoder, u10_local]`` (and ``u9_local``)
+at the new state. It
 computes the same equations as the numpy path of :mod:`flexmpc_ros.model.integrator` and
 :mod:`flexmpc_ros.model.erls`, which stays the reference (the tests hold the two equal to a
 relative 1e-12 over a 2 s run); only the order of the floating-point operations differs.
@@ -302,8 +303,9 @@ def _frozen_pass(x, x_m, ddq_m, tau, H, n_sub, n, alpha, beta, J_m, eq, poles, r
 def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
     """One emulator step on the packed arrays of :class:`CompiledStep` (a status).
 
-    ``io`` is ``[x (2 ndof) | acc (ndof) | y (2)]``: the state and the previous interval's
-    mean acceleration in; the new state, acceleration and outputs out (only on ``OK``).
+    ``io`` is ``[x (2 ndof) | acc (ndof) | y (3)]``: the state and the previous interval's
+    mean acceleration in; the new state, acceleration and outputs ``[q_encoder, u10_local,
+    u9_local]`` out (only on ``OK``).
     """
     n, zero_by, i_ua, i_u9, i_u10, n_nodes, n_rot, n_ent = (
         ic[0], ic[1] != 0, ic[2], ic[3], ic[4], ic[5], ic[6], ic[7])
@@ -379,8 +381,10 @@ def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
     th3 = ang[2]
     io[:2 * nd] = xc
     io[2 * nd:3 * nd] = a
+    c3, s3 = math.cos(th3), math.sin(th3)
     io[3 * nd] = q
-    io[3 * nd + 1] = -math.sin(th3) * xc[nd + i_u9] + math.cos(th3) * xc[nd + i_u10]
+    io[3 * nd + 1] = -s3 * xc[nd + i_u9] + c3 * xc[nd + i_u10]
+    io[3 * nd + 2] = c3 * xc[nd + i_u9] + s3 * xc[nd + i_u10]
     return OK
 
 
@@ -389,8 +393,8 @@ class CompiledStep:
 
     Two flat arrays (floats, integers) carry them, so that a call converts few arguments.
     ``step(x, tau, dt_s, n_frozen, n_sub, corrector, acc)`` returns ``(status, x_new, acc_new,
-    y)`` with ``y = [q_encoder, u10_local]`` at ``x_new``; on a status other than ``OK`` the
-    other values are undefined and nothing was changed.
+    y)`` with ``y = [q_encoder, u10_local, u9_local]`` at ``x_new``; on a status other than
+    ``OK`` the other values are undefined and nothing was changed.
     """
 
     def __init__(self, model, poles: np.ndarray, residues: np.ndarray):
@@ -427,7 +431,7 @@ class CompiledStep:
             np.concatenate(coef, axis=2).ravel(),
         ]).astype(float)
         self._nd = model.ndof
-        self._y0 = np.zeros(2)
+        self._y0 = np.zeros(3)
 
     def step(self, x, tau, dt_s, n_frozen, n_sub, corrector, acc):
         nd = self._nd

@@ -94,8 +94,9 @@ class PlantEmulator:
         self._set_true_outputs(self.model.outputs(self.x))
         self._y = self._noisy(self._y_true)
 
-    def _set_true_outputs(self, y: np.ndarray) -> None:
+    def _set_true_outputs(self, y: np.ndarray, u9_local: float | None = None) -> None:
         self._y_true = y
+        self._u9_local = u9_local
         self._y_true_of = self.x          # the state they belong to
 
     def _noisy(self, y: np.ndarray) -> np.ndarray:
@@ -136,6 +137,12 @@ class PlantEmulator:
             self._set_true_outputs(self.model.outputs(self.x))
         return self._y_true.copy()
 
+    def midspan_local(self) -> tuple[float, float]:
+        """``(u9_local, u10_local)`` of the true state now (see ``ErlsModel.midspan_local``)."""
+        if self._y_true_of is not self.x or self._u9_local is None:
+            return self.model.midspan_local(self.x)
+        return self._u9_local, float(self._y_true[1])
+
     def step(self, tau_cmd_nm: float, dt_s: float) -> np.ndarray:
         """Apply ``tau_cmd_nm`` for ``dt_s`` seconds; return the new measurement.
 
@@ -154,15 +161,18 @@ class PlantEmulator:
         try:
             x_new = integ.step(self.x, tau, dt_s)
             y = integ.last_outputs      # the compiled step checked the range and has them
+            u9_local = None
             if y is None:
                 self.model.angles(x_new[-1])
                 y = self.model.outputs(x_new)
+            else:
+                y, u9_local = y[:2], float(y[2])
         except (DeadPointError, FloatingPointError, np.linalg.LinAlgError) as exc:
             raise PlantFault(f"plant left its valid range at t = {self.t_s:.4f} s: {exc}") from exc
         self.x = x_new
         self.t_s += dt_s
         self.last_tau_applied_nm = tau
-        self._set_true_outputs(y)
+        self._set_true_outputs(y, u9_local)
         self._y = self._noisy(y)
         return self._y.copy()
 

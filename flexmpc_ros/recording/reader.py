@@ -30,7 +30,16 @@ from mcap_ros2.decoder import DecoderFactory
 from .bag import RUN_METADATA_NAME
 from .messages import NS_PER_S
 from .qos import qos_from_yaml
-from .topics import CLOCK, DIAGNOSTICS, JOINT_STATE, JOINT_STATE_TOPICS
+from .topics import (
+    APPLIED_COMMAND,
+    CLOCK,
+    COMMAND_JOINT,
+    COMMAND_NAMES,
+    DIAGNOSTICS,
+    JOINT_STATE,
+    JOINT_STATE_TOPICS,
+    PLANT_STATE,
+)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -160,8 +169,20 @@ class RunData:
     decode_errors: int = 0
 
     def joint(self, topic: str) -> JointSeries:
-        """The JointState series of ``topic`` (empty if the topic was not recorded)."""
-        return self.joints.get(topic) or JointSeries(topic)
+        """The JointState series of ``topic`` (empty if the topic was not recorded).
+
+        ``/flexmpc/applied_command`` of a recording that carries the applied command in
+        plant_state (joint ``crank_command``) is that joint, as the one joint ``crank``.
+        """
+        got = self.joints.get(topic)
+        if got is None and topic == APPLIED_COMMAND:
+            ps = self.joints.get(PLANT_STATE)
+            if ps is not None and ps.has(COMMAND_JOINT):
+                i = ps.index(COMMAND_JOINT)
+                return JointSeries(topic, COMMAND_NAMES, ps.stamp_ns, ps.log_time_ns,
+                                   ps.publish_time_ns, ps.position[:, i:i + 1],
+                                   ps.velocity[:, i:i + 1], ps.effort[:, i:i + 1])
+        return got or JointSeries(topic)
 
     @property
     def message_count(self) -> int:

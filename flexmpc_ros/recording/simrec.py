@@ -35,17 +35,19 @@ class SimRecorder:
         meta["mode"] = self.mode
         self.bag.add_run_metadata(meta)
         self._model = blocks.plant.model
+        self._state_layout = content.PlantStateLayout(self._model)
         if blocks.observer is not None:
             from flexmpc_ros.model.erls import ErlsModel
 
             self._nominal = ErlsModel(scenario.model)
+            self._est_layout = content.StateEstimateLayout(self._nominal, blocks.observer)
         self.bag.write(topics.REFERENCE, content.reference(0, scenario.q_ref_rad), 0)
 
     def control(self, t_s: float, y, u: float, blocks, mpc_result) -> None:
         ns = _ns(t_s)
         self.bag.write(topics.MEASUREMENT, content.measurement(ns, y), ns)
         if blocks.observer is not None:
-            est = content.state_estimate(ns, self._nominal, blocks.observer)
+            est = content.state_estimate(ns, self._nominal, blocks.observer, self._est_layout)
             self.bag.write(topics.STATE_ESTIMATE, est, ns)
         self.bag.write(topics.TORQUE_COMMAND, content.command(ns, u), ns)
         self._last_cmd_stamp_s = t_s
@@ -56,18 +58,18 @@ class SimRecorder:
     def plant(self, t_s: float, x_start, tau_applied: float) -> None:
         """One plant period that started at ``t_s`` in state ``x_start``."""
         ns = _ns(t_s)
-        self.bag.write(topics.PLANT_STATE,
-                       content.plant_state(ns, self._model, x_start, tau_applied), ns)
         age = t_s - self._last_cmd_stamp_s
-        self.bag.write(topics.APPLIED_COMMAND, content.applied_command(ns, tau_applied, age), ns)
+        self.bag.write(topics.PLANT_STATE,
+                       content.plant_state(ns, self._model, x_start, tau_applied,
+                                           self._state_layout, age), ns)
 
     def finish(self, result) -> None:
         # the final state (after the last period) completes the plant_state series
         if result.fault is None:
             ns = _ns(result.t_s[-1])
             self.bag.write(topics.PLANT_STATE,
-                           content.plant_state(ns, self._model, result.x[-1], result.tau_nm[-1]),
-                           ns)
+                           content.plant_state(ns, self._model, result.x[-1], result.tau_nm[-1],
+                                               self._state_layout, applied=False), ns)
         self.bag.close()
 
     def _diagnostics(self, ns: int, blocks, res) -> dict:

@@ -21,6 +21,9 @@ PLANT_STATE = "/flexmpc/plant_state"
 STATE_ESTIMATE = "/flexmpc/state_estimate"
 TORQUE_COMMAND = "/flexmpc/torque_command"
 REFERENCE = "/flexmpc/reference"
+#: Recordings before the plant_state carried the applied command had this topic; the reader
+#: derives it from plant_state's ``crank_command`` joint for newer ones
+#: (:meth:`flexmpc_ros.recording.reader.RunData.joint`).
 APPLIED_COMMAND = "/flexmpc/applied_command"
 DIAGNOSTICS = "/diagnostics"
 CLOCK = "/clock"
@@ -36,7 +39,6 @@ TOPIC_TYPES: dict[str, str] = {
     STATE_ESTIMATE: JOINT_STATE,
     TORQUE_COMMAND: JOINT_STATE,
     REFERENCE: JOINT_STATE,
-    APPLIED_COMMAND: JOINT_STATE,
     DIAGNOSTICS: DIAGNOSTIC_ARRAY,
     CLOCK: CLOCK_TYPE,
 }
@@ -51,9 +53,15 @@ MEASUREMENT_NAMES: tuple[str, ...] = ("crank", "follower_midspan")  # position [
 ELASTIC_NAMES: tuple[str, ...] = ("u1", *(f"u{i}" for i in range(3, 13)), "uA")
 N_ELASTIC = len(ELASTIC_NAMES)
 #: ``q`` is the crank angle at the motor (encoder), ``q_erls`` the ERLS coordinate.
-PLANT_STATE_NAMES: tuple[str, ...] = ("q", "q_erls", *ELASTIC_NAMES, "u9_local", "u10_local")
+#: The last joint of plant_state, ``crank_command``, is the command the plant applies from that
+#: tick: position = age of the measurement it answers [s], velocity = its measurement-to-command
+#: latency at the plant [s], effort = the torque applied [N m] (what the earlier
+#: applied_command topic held, one message per tick fewer).
+COMMAND_JOINT = "crank_command"
+PLANT_STATE_NAMES: tuple[str, ...] = ("q", "q_erls", *ELASTIC_NAMES, "u9_local", "u10_local",
+                                      COMMAND_JOINT)
 STATE_ESTIMATE_NAMES: tuple[str, ...] = ("q", "q_erls", *ELASTIC_NAMES)  # + disturbance names
-COMMAND_NAMES: tuple[str, ...] = ("crank",)  # torque_command, applied_command, reference
+COMMAND_NAMES: tuple[str, ...] = ("crank",)  # torque_command, reference
 
 # ---- QoS ---------------------------------------------------------------------------------
 #: rmw's RMW_DURATION_INFINITE as rosbag2 writes it (sec = INT64_MAX // 1e9, nsec = remainder)
@@ -121,15 +129,28 @@ TOPIC_QOS: dict[str, dict] = {
     STATE_ESTIMATE: qos_profile(),
     TORQUE_COMMAND: qos_profile(),
     REFERENCE: qos_profile(durability="transient_local", depth=1),
-    APPLIED_COMMAND: qos_profile(),
     DIAGNOSTICS: qos_profile(),
     CLOCK: qos_profile(reliability="best_effort", depth=1),
 }
 
 
-def default_qos(topic: str) -> dict:
-    """A copy of the preset QoS of ``topic`` (reliable, volatile, keep last 10 if not listed)."""
-    return copy.deepcopy(TOPIC_QOS[topic]) if topic in TOPIC_QOS else qos_profile()
+#: the topics sent every period: their reliability depends on the mode (:func:`default_qos`)
+PER_PERIOD_TOPICS: tuple[str, ...] = (MEASUREMENT, PLANT_STATE, STATE_ESTIMATE, TORQUE_COMMAND)
+
+
+def default_qos(topic: str, mode: str = "lockstep") -> dict:
+    """A copy of the preset QoS of ``topic`` (reliable, volatile, keep last 10 if not listed).
+
+    In ``realtime`` the per-period topics are best effort, ROS 2's sensor-data practice: a
+    message that arrives late is no use to a 1 kHz loop, and a reliable writer costs about a
+    third more CPU per message here (acknowledgements, heartbeats). In ``lockstep`` they stay
+    reliable: the plant waits for every command and the results must equal the in-process
+    simulation, so none may be lost.
+    """
+    q = copy.deepcopy(TOPIC_QOS[topic]) if topic in TOPIC_QOS else qos_profile()
+    if mode == "realtime" and topic in PER_PERIOD_TOPICS:
+        q["reliability"] = "best_effort"
+    return q
 
 
 def validate_qos(qos: dict) -> dict:

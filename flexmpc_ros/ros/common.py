@@ -119,14 +119,15 @@ MODES = ("lockstep", "realtime")
 PUBLISHER_DEPTH = 1000
 
 
-def pub_qos(topic: str) -> QoSProfile:
+def pub_qos(topic: str, mode: str = "lockstep") -> QoSProfile:
     """QoS of a node's publisher of a per-period topic: the table's, depth ``PUBLISHER_DEPTH``."""
-    return qos(topic, depth=PUBLISHER_DEPTH)
+    return qos(topic, depth=PUBLISHER_DEPTH, mode=mode)
 
 
-def qos(topic: str, depth: int | None = None) -> QoSProfile:
-    """The QoS of a project topic (design.md's table), optionally with another depth."""
-    d = default_qos(topic)
+def qos(topic: str, depth: int | None = None, mode: str = "lockstep") -> QoSProfile:
+    """The QoS of a project topic in ``mode`` (design.md's table), optionally with another
+    depth."""
+    d = default_qos(topic, mode)
     if depth is not None:
         d["depth"] = int(depth)
     return qos_from_dict(d)

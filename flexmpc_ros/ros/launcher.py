@@ -515,14 +515,14 @@ def expected_matches(controller: str, mode: str, topics: Iterable[str] | None = 
     # composed: the observer and the controller hand estimates and commands over in-process
     local = controller == "mpc" and layout == "composed"
     pubs: dict[str, list[str]] = {
-        T.MEASUREMENT: ["plant"], T.PLANT_STATE: ["plant"], T.APPLIED_COMMAND: ["plant"],
+        T.MEASUREMENT: ["plant"], T.PLANT_STATE: ["plant"],
         T.TORQUE_COMMAND: [ctrl], T.REFERENCE: ["launcher"],
         T.STATE_ESTIMATE: ["observer"] if controller == "mpc" else [],
         T.CLOCK: ["plant"] if sim else [],
     }
     subs: dict[str, list[str]] = {
         T.MEASUREMENT: ["observer"] if controller == "mpc" else ["pid"],
-        T.PLANT_STATE: [], T.APPLIED_COMMAND: [],
+        T.PLANT_STATE: [],
         T.TORQUE_COMMAND: ["plant"] + (["observer"] if controller == "mpc" and not local
                                        else []),
         T.REFERENCE: [ctrl],
@@ -533,7 +533,7 @@ def expected_matches(controller: str, mode: str, topics: Iterable[str] | None = 
         subs.setdefault(t, []).append("recorder")
     out: dict[str, dict[str, int]] = {n: {} for n in graph_nodes(controller)}
     reported_pub = {
-        "plant": [T.MEASUREMENT, T.PLANT_STATE, T.APPLIED_COMMAND] + ([T.CLOCK] if sim else []),
+        "plant": [T.MEASUREMENT, T.PLANT_STATE] + ([T.CLOCK] if sim else []),
         "observer": [T.STATE_ESTIMATE], "controller": [T.TORQUE_COMMAND],
         "pid": [T.TORQUE_COMMAND], "recorder": [],
     }
@@ -559,6 +559,7 @@ def node_parameters(scenario, node: str, mode: str, bag: str | None = None,
     values: dict[str, Any] = {}
     if node == "recorder":
         values["path"] = str(bag)
+        values["mode"] = mode
         if run_metadata is not None:
             values["run_metadata"] = json.dumps(run_metadata, sort_keys=True, default=float)
     else:

@@ -133,19 +133,23 @@ class ObserverNode(FlexNode):
         self._i_q = blocks.model_sys.state_index("q")
         self.acquired_q: float | None = None
         self.nominal = ErlsModel(scenario.model)
-        self.est_names = content.state_estimate_names(self.nominal, self.observer)
+        self.est_layout = content.StateEstimateLayout(self.nominal, self.observer)
+        self.est_names = self.est_layout.names
         self.meas_codec = JointStateCodec(T.MEASUREMENT_NAMES)
         self.cmd_codec = JointStateCodec(T.COMMAND_NAMES)
         self.est_codec = JointStateCodec(self.est_names)
 
         qo = common.QOS_OVERRIDES()
         self.pub_est = self.create_publisher(
-            JointState, T.STATE_ESTIMATE, pub_qos(T.STATE_ESTIMATE), qos_overriding_options=qo)
+            JointState, T.STATE_ESTIMATE, pub_qos(T.STATE_ESTIMATE, self.cfg.mode),
+            qos_overriding_options=qo)
         self.sub_meas = self.create_subscription(
-            JointState, T.MEASUREMENT, self._on_measurement, qos(T.MEASUREMENT), raw=True,
+            JointState, T.MEASUREMENT, self._on_measurement,
+            qos(T.MEASUREMENT, mode=self.cfg.mode), raw=True,
             qos_overriding_options=qo)
         self.sub_cmd = None if local_commands else self.create_subscription(
-            JointState, T.TORQUE_COMMAND, self.take_command, qos(T.TORQUE_COMMAND), raw=True,
+            JointState, T.TORQUE_COMMAND, self.take_command,
+            qos(T.TORQUE_COMMAND, mode=self.cfg.mode), raw=True,
             qos_overriding_options=qo)
 
         self.commands: OrderedDict[int, float] = OrderedDict()
@@ -279,9 +283,9 @@ class ObserverNode(FlexNode):
             self.observer.step(y, self.u_prev)
             if self.observer.last_step_predict_only:
                 self.n_invalid += 1
-        d = content.state_estimate(stamp, self.nominal, self.observer)
+        pos, vel = self.est_layout.arrays(self.observer.x_hat)
         self._effort[0] = tau_plant
-        data = self.est_codec.encode(stamp, d["position"], d["velocity"], self._effort)
+        data = self.est_codec.encode(stamp, pos, vel, self._effort)
         if self._sink is not None:
             self._sink(data)                # the controller answers first, then the topic
         self.pub_est.publish(data)

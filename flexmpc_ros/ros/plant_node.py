@@ -8,10 +8,10 @@ publishes the measurement; every plant period the true state and the torque it a
 Topics (QoS from :mod:`flexmpc_ros.recording.topics`):
 
 - publishes ``/flexmpc/measurement`` (every control period, stamp ``t_k``), ``/flexmpc/
-  plant_state`` and ``/flexmpc/applied_command`` (every plant period ``t_i``: the state at
-  ``t_i`` and the torque applied over ``[t_i, t_i+1)``; in lockstep one last plant_state at
-  ``t_N``, as the in-process recording has), ``/clock`` (lockstep, every plant period),
-  ``/diagnostics``;
+  plant_state`` (every plant period ``t_i``: the state at ``t_i`` and, as its joint
+  ``crank_command``, the command applied over ``[t_i, t_i+1)``; in lockstep one last
+  plant_state at ``t_N``, as the in-process recording has), ``/clock`` (lockstep, every plant
+  period), ``/diagnostics``;
 - subscribes ``/flexmpc/torque_command``.
 
 Modes (parameter ``mode``, read-only):
@@ -29,7 +29,7 @@ Modes (parameter ``mode``, read-only):
     *late*. If the newest command answers a measurement older than ``watchdog_s`` (default
     five control periods), the watchdog applies zero torque (or holds, ``on_missing_command``)
     and reports ERROR.
-    ``applied_command``'s position is the age of the measurement the applied command answers,
+    ``crank_command``'s position is the age of the measurement the applied command answers,
     counted in plant periods (``(i - j) * 1 ms``), so that timer jitter does not blur "one
     period old"; its velocity is that command's measurement-to-command latency as the plant
     saw it (wall time of its receipt minus its stamp, s), which, unlike the recorder's receive
@@ -192,22 +192,21 @@ class PlantNode(FlexNode):
         self.tau_max = float(self.scenario.tau_max_nm)
 
         self.meas_codec = JointStateCodec(T.MEASUREMENT_NAMES)
-        self.state_codec = JointStateCodec(content.plant_state_names(self.model))
+        self.state_layout = content.PlantStateLayout(self.model)
+        self.state_codec = JointStateCodec(self.state_layout.names)
         self.cmd_codec = JointStateCodec(T.COMMAND_NAMES)
         qo = common.QOS_OVERRIDES()
-        self.pub_meas = self.create_publisher(JointState, T.MEASUREMENT, pub_qos(T.MEASUREMENT),
-                                              qos_overriding_options=qo)
-        self.pub_state = self.create_publisher(JointState, T.PLANT_STATE, pub_qos(T.PLANT_STATE),
-                                               qos_overriding_options=qo)
-        self.pub_applied = self.create_publisher(
-            JointState, T.APPLIED_COMMAND, pub_qos(T.APPLIED_COMMAND), qos_overriding_options=qo)
+        md = cfg.mode
+        self.pub_meas = self.create_publisher(
+            JointState, T.MEASUREMENT, pub_qos(T.MEASUREMENT, md), qos_overriding_options=qo)
+        self.pub_state = self.create_publisher(
+            JointState, T.PLANT_STATE, pub_qos(T.PLANT_STATE, md), qos_overriding_options=qo)
         self.pub_clock = self.create_publisher(Clock, T.CLOCK, qos(T.CLOCK)) \
             if not self.realtime else None
         self.sub_cmd = self.create_subscription(
-            JointState, T.TORQUE_COMMAND, self._on_command, qos(T.TORQUE_COMMAND),
+            JointState, T.TORQUE_COMMAND, self._on_command, qos(T.TORQUE_COMMAND, mode=md),
             raw=True, qos_overriding_options=qo)
-        pubs = {T.MEASUREMENT: self.pub_meas, T.PLANT_STATE: self.pub_state,
-                T.APPLIED_COMMAND: self.pub_applied}
+        pubs = {T.MEASUREMENT: self.pub_meas, T.PLANT_STATE: self.pub_state}
         if self.pub_clock is not None:
             pubs[T.CLOCK] = self.pub_clock
 
@@ -218,7 +217,7 @@ class PlantNode(FlexNode):
         self.cmd_tick: int | None = None    # tick of the measurement the held command answers
         self.cmd_stamp_ns: int | None = None
         self.cmd_latency_s = math.nan       # realtime: receipt time - stamp of the held command
-        self.last_cmd_stamp_s = math.nan    # lockstep: for applied_command's age
+        self.last_cmd_stamp_s = math.nan    # lockstep: for the applied command's age
         self.waiting_stamp: int | None = None
         self.wait_deadline = 0.0
         self.stamp_tick: OrderedDict[int, int] = OrderedDict()
@@ -381,21 +380,21 @@ class PlantNode(FlexNode):
         sec, nsec = split_stamp(stamp_ns)
         self.pub_clock.publish(CDR_LE + _CLOCK.pack(sec, nsec))
 
-    def _publish_state(self, stamp_ns: int, x, tau_applied: float) -> None:
-        d = content.plant_state(stamp_ns, self.model, x, tau_applied)
-        self.pub_state.publish(
-            self.state_codec.encode(stamp_ns, d["position"], d["velocity"], d["effort"]))
-
-    def _publish_applied(self, stamp_ns: int, tau_applied: float, age_s: float,
-                         latency_s: float | None = None) -> None:
-        vel = None if latency_s is None else [latency_s]
-        self.pub_applied.publish(self.cmd_codec.encode(stamp_ns, [age_s], vel, [tau_applied]))
+    def _publish_state(self, stamp_ns: int, x, tau_applied: float, midspan=None,
+                       age_s: float = math.nan, latency_s: float = math.nan,
+                       applied: bool = True) -> None:
+        """The state at the tick ``stamp_ns`` and the command applied from it (its age and,
+        in realtime, its latency at the plant); ``applied=False`` for the final state."""
+        pos, vel, eff = self.state_layout.arrays(x, tau_applied, midspan, age_s, latency_s,
+                                                 applied)
+        self.pub_state.publish(self.state_codec.encode(stamp_ns, pos, vel, eff))
 
     def _step(self) -> tuple[np.ndarray, float] | None:
         """One plant period with the held command; None after a plant fault."""
         from ..model.plant import PlantFault
 
         x_start = self.plant.x
+        self._midspan_start = self.plant.midspan_local()
         try:
             self.plant.step(self.u, self.dt_s)
         except PlantFault as exc:
@@ -422,14 +421,14 @@ class PlantNode(FlexNode):
             self._publish_clock(t_next)
             if self.i % self.kc == 0:
                 self._publish_measurement(t_next, self.i)
-        self._publish_state(tick * self.dt_ns, x_start, tau)
-        self._publish_applied(tick * self.dt_ns, tau, age)
+        self._publish_state(tick * self.dt_ns, x_start, tau, self._midspan_start, age)
 
     def _advance_lockstep(self) -> None:
         """Step through the ticks that need no command, up to the next control instant."""
         while self.state == "running":
             if self.i >= self.n_ticks:
-                self._publish_state(self.i * self.dt_ns, self.plant.x, self.last_tau_applied)
+                self._publish_state(self.i * self.dt_ns, self.plant.x, self.last_tau_applied,
+                                    applied=False)
                 self._finish()
                 return
             stamp = self.i * self.dt_ns
@@ -481,9 +480,8 @@ class PlantNode(FlexNode):
         x_start, tau = out
         self.i += 1
         self.rate.tick(now)
-        self._publish_state(stamp, x_start, tau)
-        self._publish_applied(stamp, tau, age, self.cmd_latency_s if self.cmd_tick is not None
-                              else math.nan)
+        self._publish_state(stamp, x_start, tau, self._midspan_start, age,
+                            self.cmd_latency_s if self.cmd_tick is not None else math.nan)
         if self.i >= self.n_ticks:
             # no extra final state here: its stamp would be no tick's, and a recording's
             # per-tick topics are checked for holes by their common stamps
@@ -504,8 +502,7 @@ class PlantNode(FlexNode):
         self.get_logger().info(self._summary())
         t0 = time.perf_counter()
         deadline = Duration(seconds=self.cfg.linger_s)
-        pubs = {T.MEASUREMENT: self.pub_meas, T.PLANT_STATE: self.pub_state,
-                T.APPLIED_COMMAND: self.pub_applied}
+        pubs = {T.MEASUREMENT: self.pub_meas, T.PLANT_STATE: self.pub_state}
         not_acked = [t for t, pub in pubs.items() if not pub.wait_for_all_acked(deadline)]
         if not self.diagnostics.wait_delivered(self.cfg.linger_s):
             not_acked.append(T.DIAGNOSTICS)
