@@ -1073,7 +1073,9 @@ class MpcController:
                                  f"{first_range_nm!r}")
             rng = (a_lo, a_hi)
         self.n_steps += 1
-        if not (math.isfinite(r) and math.isfinite(u_prev) and math.isfinite(x.sum())):
+        # one reduction, not ndarray.sum's wrapper (a sum that overflows counts as non-finite)
+        if not (math.isfinite(r) and math.isfinite(u_prev)
+                and math.isfinite(np.add.reduce(x))):
             self.n_invalid_inputs += 1
             if not math.isfinite(u_prev):
                 u_prev = self._u_last
@@ -1124,7 +1126,7 @@ class MpcController:
             sol = res.x
         solve_time = time.perf_counter() - t0
 
-        finite = math.isfinite(sol.sum())
+        finite = math.isfinite(np.add.reduce(sol))
         if err or status_val not in _SOLVED or not finite:
             if err:
                 status = f"update rejected (OSQP error {err})"

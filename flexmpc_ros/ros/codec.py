@@ -28,6 +28,7 @@ NS_PER_S = 1_000_000_000
 CDR_LE = b"\x00\x01\x00\x00"
 _TIME = struct.Struct("<iI")
 _U32 = struct.Struct("<I")
+_F8 = np.dtype("<f8")
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 
 
@@ -99,8 +100,34 @@ class JointStateCodec:
             block += _U32.pack(len(d) + 1) + d + b"\x00"
         self._prefix_after_stamp = bytes(block)
         self._arrays_at = 12 + len(block)  # absolute offset just past the names
+        self._layouts: dict[tuple, tuple[bytes, ...]] = {}
 
     # ------------------------------------------------------------------ encode
+    def _layout(self, present: tuple[bool, bool, bool]) -> tuple[bytes, ...]:
+        """The constant byte runs around the stamp and the non-empty arrays, for one pattern of
+        non-empty arrays (built once per pattern): the message is ``runs[0] + stamp + runs[1]
+        + array + runs[2] + ...``."""
+        runs = [CDR_LE]
+        cur = bytearray(self._prefix_after_stamp)
+        length = 12 + len(cur)
+        for has in present:
+            pad = _pad(length - 4, 4)
+            cur += b"\x00" * pad
+            length += pad
+            if not has:
+                cur += b"\x00\x00\x00\x00"
+                length += 4
+                continue
+            cur += _U32.pack(self.n)
+            length += 4
+            pad = _pad(length - 4, 8)
+            cur += b"\x00" * pad
+            length += pad + 8 * self.n
+            runs.append(bytes(cur))
+            cur = bytearray()
+        runs.append(bytes(cur))
+        return tuple(runs)
+
     def encode(self, stamp_ns: int, position=None, velocity=None, effort=None) -> bytes:
         """Serialize one message.
 
@@ -117,26 +144,33 @@ class JointStateCodec:
             If a non-empty array does not have one entry per name.
         """
         sec, nanosec = split_stamp(stamp_ns)
-        out = bytearray(CDR_LE)
-        out += _TIME.pack(sec, nanosec)
-        out += self._prefix_after_stamp
+        values = []
+        present = []
         for field, arr in (("position", position), ("velocity", velocity), ("effort", effort)):
-            out += b"\x00" * _pad(len(out) - 4, 4)
             if arr is None:
-                out += b"\x00\x00\x00\x00"
+                present.append(False)
                 continue
-            a = np.asarray(arr, dtype="<f8").reshape(-1)
-            if a.size == 0:
-                out += b"\x00\x00\x00\x00"
+            if not (type(arr) is np.ndarray and arr.dtype == _F8 and arr.ndim == 1):
+                arr = np.asarray(arr, dtype="<f8").reshape(-1)
+            if arr.size == 0:
+                present.append(False)
                 continue
-            if a.size != self.n:
+            if arr.size != self.n:
                 raise ValueError(
-                    f"JointState.{field} must have {self.n} entries (one per name), got {a.size}"
+                    f"JointState.{field} must have {self.n} entries (one per name), got "
+                    f"{arr.size}"
                 )
-            out += _U32.pack(a.size)
-            out += b"\x00" * _pad(len(out) - 4, 8)
-            out += a.tobytes()
-        return bytes(out)
+            present.append(True)
+            values.append(arr.tobytes())
+        key = tuple(present)
+        runs = self._layouts.get(key)
+        if runs is None:
+            runs = self._layouts[key] = self._layout(key)
+        parts = [runs[0], _TIME.pack(sec, nanosec), runs[1]]
+        for v, run in zip(values, runs[2:], strict=True):
+            parts.append(v)
+            parts.append(run)
+        return b"".join(parts)
 
     # ------------------------------------------------------------------ decode
     def decode(self, data: bytes) -> DecodedJointState:

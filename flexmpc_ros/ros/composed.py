@@ -2,9 +2,10 @@
 
 The two stay separate rclpy nodes (own names, parameters, diagnostics; the observer still
 publishes ``/flexmpc/state_estimate`` for the recorder and anyone else), sharing one process
-and one executor. What they would send each other through the middleware they hand over as
-the same serialized bytes: each estimate goes to the controller before it is published, and
-each command to the observer right after it is published. That saves a process (its executor,
+and one executor. What they would send each other through the middleware they hand over
+directly: each estimate (the state vector the controller would decode from the message) goes
+to the controller before it is published, and each command, serialized, to the observer right
+after it is published. That saves a process (its executor,
 timers and middleware threads) and one hop on the control path, so that measurement ->
 command costs one round trip through the middleware plus the computation: the layout the
 launcher uses by default (``flexmpc run --layout composed``).
@@ -23,8 +24,9 @@ from .observer_node import ObserverNode
 def compose():
     """The observer and the MPC nodes, wired to each other in-process."""
     box = {}
-    observer = ObserverNode(estimate_sink=lambda data: box["controller"].take_input(data),
-                            local_commands=True)
+    observer = ObserverNode(
+        estimate_sink=lambda stamp, x, tau: box["controller"].take_estimate(stamp, x, tau),
+        local_commands=True)
     try:
         controller = MpcNode(local_input=True, command_sink=observer.take_command)
     except BaseException:

@@ -124,7 +124,7 @@ class ControllerBase(FlexNode):
             raw=True,
             qos_overriding_options=qo)
         self.input_topic = input_topic
-        self.pending: bytes | None = None
+        self.pending = None                 # an input waiting for the reference: a callable
         self.pending_deadline = 0.0
         self.last_cmd = 0.0
         self.safe_sent = False
@@ -150,26 +150,30 @@ class ControllerBase(FlexNode):
     # ------------------------------------------------------------------ flow
     def _on_reference(self) -> None:
         if self.pending is not None:
-            data, self.pending = self.pending, None
-            self._handle(data)
+            answer, self.pending = self.pending, None
+            answer()
 
     def take_input(self, data: bytes) -> None:
         """A serialized input (from the subscription, or handed over in-process)."""
+        self._arrived(lambda: self._handle(data))
+
+    def _arrived(self, answer) -> None:
+        """An input came: ``answer()`` handles it now, or once the reference is known."""
         self.last_rx = time.monotonic()
         self.n_in += 1
         if self.reference.q_ref_rad is None and not self.realtime:
             if self.pending is None:
                 self.pending_deadline = time.monotonic() + self.cfg.reference_timeout_s
-            self.pending = data  # answer the newest input once the reference is known
+            self.pending = answer  # answer the newest input once the reference is known
             return
-        self._handle(data)
+        answer()
 
     def _on_timer(self) -> None:
         self._take_updates()
         if self.pending is not None and time.monotonic() > self.pending_deadline:
-            data, self.pending = self.pending, None
+            answer, self.pending = self.pending, None
             self.get_logger().warning("no reference received: sending the safe command")
-            self._handle(data)
+            answer()
 
     def _take_updates(self) -> None:
         upd = self.node_params.take_update()
@@ -294,18 +298,32 @@ class MpcNode(ControllerBase):
         if sol:
             self.mpc.update_solver_settings(**sol)
 
+    def take_estimate(self, stamp: int, x, tau_plant: float) -> None:
+        """An estimate handed over in-process by the observer composed with this node: the
+        state ``x`` of the augmented model and the torque in force at the plant (no decoding,
+        the observer made it)."""
+        self._arrived(lambda: self._answer(stamp, x, tau_plant))
+
     def _handle(self, data: bytes) -> None:
-        self._take_updates()
         try:
             m = self.est_codec.decode(data)
         except CdrError:
+            self._take_updates()
             self.n_invalid += 1
             return  # no stamp to answer
         stamp = m.stamp_ns
         if (m.names != self.est_names or m.position.shape[0] != len(self.est_names)
                 or m.velocity.shape[0] != len(self.est_names)):
+            self._take_updates()
             self.n_invalid += 1
             return self._send_safe(stamp)
+        x = state_from_estimate(m.position, m.velocity, self.n_elastic)
+        tau_plant = float(m.effort[0]) if m.effort.shape[0] else math.nan
+        return self._answer(stamp, x, tau_plant)
+
+    def _answer(self, stamp: int, x, tau_plant: float) -> None:
+        """Answer the estimate ``x`` stamped ``stamp`` (see the module docstring)."""
+        self._take_updates()
         if self._is_stale(stamp):
             self.n_stale += 1
             return self._send_safe(stamp)
@@ -313,7 +331,6 @@ class MpcNode(ControllerBase):
         if q_ref is None:
             self.n_no_reference += 1
             return self._send_safe(stamp)
-        x = state_from_estimate(m.position, m.velocity, self.n_elastic)
         t0 = time.perf_counter()
         u_prev = self.last_cmd if self.safe_sent else None
         first_range = None
@@ -325,7 +342,6 @@ class MpcNode(ControllerBase):
             # last command is too old to be applied); none reported: the watchdog's zero
             gap = (self._last_input_ns is not None
                    and (now - self._last_input_ns) * 1e-9 > self.cfg.stale_after_s)
-            tau_plant = float(m.effort[0]) if m.effort.shape[0] else math.nan
             dmax = self.mpc.config.dtau_max_nm
             if math.isfinite(tau_plant):
                 u_prev = tau_plant

@@ -107,8 +107,8 @@ class ObserverNode(FlexNode):
     ----------
     estimate_sink : callable, optional
         Composed with the controller in one process (:mod:`flexmpc_ros.ros.composed`): each
-        serialized estimate is handed to ``estimate_sink(data)`` before it is published, so the
-        controller answers without a middleware hop.
+        estimate is handed to ``estimate_sink(stamp, x_hat, tau_plant)`` before it is
+        published, so the controller answers without a middleware hop.
     local_commands : bool
         Composed: the controller hands its commands to :meth:`take_command`; no
         ``/flexmpc/torque_command`` subscription.
@@ -283,12 +283,12 @@ class ObserverNode(FlexNode):
             self.observer.step(y, self.u_prev)
             if self.observer.last_step_predict_only:
                 self.n_invalid += 1
-        pos, vel = self.est_layout.arrays(self.observer.x_hat)
-        self._effort[0] = tau_plant
-        data = self.est_codec.encode(stamp, pos, vel, self._effort)
+        x_hat = self.observer.x_hat
         if self._sink is not None:
-            self._sink(data)                # the controller answers first, then the topic
-        self.pub_est.publish(data)
+            self._sink(stamp, x_hat, tau_plant)    # the controller answers first, then the topic
+        pos, vel = self.est_layout.arrays(x_hat)
+        self._effort[0] = tau_plant
+        self.pub_est.publish(self.est_codec.encode(stamp, pos, vel, self._effort))
         self.step_time.add(time.perf_counter() - t0)
         self.stamps.append(stamp)
         self.n_meas += 1
