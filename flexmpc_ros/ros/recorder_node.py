@@ -39,7 +39,7 @@ from ..recording.bag import BagWriter
 from ..recording.topics import TOPIC_TYPES, default_qos
 from . import common
 from .codec import header_stamp_ns
-from .common import ERROR, OK, WARN, Diagnostics, FlexNode, RateMeter, qos, run_node
+from .common import ERROR, OK, WARN, Diagnostics, FlexNode, qos, run_node
 from .params import ConfigParameters
 
 
@@ -154,7 +154,7 @@ class RecorderNode(FlexNode):
         self.lost = 0
         self.bad_stamps = 0
         self.write_error: str | None = None
-        self._rate = RateMeter()
+        self._rate_mark = (time.monotonic(), 0)     # (time, messages) at the last status
         self._last_msg = time.monotonic()
         self._stop_at: float | None = None
         try:
@@ -187,6 +187,13 @@ class RecorderNode(FlexNode):
     # ------------------------------------------------------------------ messages
     def _callback(self, topic: str):
         clock = self.get_clock()
+        # receive time on the node's clock: simulated under use_sim_time, else the system
+        # clock, which time.time_ns reads without building rclpy Time objects
+        if self.get_parameter("use_sim_time").value:
+            def now_ns() -> int:
+                return clock.now().nanoseconds
+        else:
+            now_ns = time.time_ns
         bag = self.bag
         counts = self.counts
         data_topic = topic != T.DIAGNOSTICS  # the quiet check after a stop ignores statuses
@@ -194,7 +201,7 @@ class RecorderNode(FlexNode):
         def on_message(data: bytes) -> None:
             if self.write_error is not None:
                 return
-            log_ns = clock.now().nanoseconds
+            log_ns = now_ns()
             pub_ns = header_stamp_ns(data)
             if pub_ns is None or pub_ns < 0:
                 self.bad_stamps += 1
@@ -208,10 +215,8 @@ class RecorderNode(FlexNode):
                 self.bad_stamps += 1
                 return
             counts[topic] += 1
-            now = time.monotonic()
             if data_topic:
-                self._last_msg = now
-            self._rate.tick(now)
+                self._last_msg = time.monotonic()
 
         return on_message
 
@@ -282,10 +287,14 @@ class RecorderNode(FlexNode):
                 f"flush; {self.lost} lost")
 
     def _status(self):
+        total = sum(self.counts.values())
+        now = time.monotonic()
+        t0, n0 = self._rate_mark
+        self._rate_mark = (now, total)
         values = {
-            "messages": sum(self.counts.values()),
+            "messages": total,
             "messages_lost": self.lost,
-            "rate_hz": self._rate.rate_hz(),
+            "rate_hz": (total - n0) / (now - t0) if now > t0 else 0.0,
             "bad_stamps": self.bad_stamps,
             "path": str(self.bag.path),
         }
