@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-timing test-faults fault-study lint venv clean
+.PHONY: demo test test-faults fault-study lint venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,25 +16,14 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/flexmpc demo --out out/demo
+	$(BIN)/flexmpc demo --out out/demo --bags out/demo/bags
 
+# every test once, in one session; the session is stopped (SIGINT, then SIGKILL) after
+# TEST_LIMIT_S so that a graph that hangs cannot hang the suite
+TEST_LIMIT_S ?= 540
 test: $(STAMP)
 	$(BIN)/ruff check flexmpc_ros tests
-	$(BIN)/python -m pytest -q
-	$(MAKE) --no-print-directory test-timing
-
-# the live fault tests that assert realtime timing (marked timing_live, deselected above): on a
-# shared 2-core host one of them fails in about one run in six for the host's sake (README,
-# "Which run where"), so the failed ones run once more, in a new session on new graphs; a test
-# must then pass. A session is stopped (SIGINT) after TIMING_LIMIT_S: it takes about 55 s, and
-# a graph that hangs (Fast DDS after a kill -9, seen once) must not hang the suite
-TIMING_LIMIT_S ?= 240
-TIMING := timeout --signal=INT --kill-after=30 $(TIMING_LIMIT_S) $(BIN)/python -m pytest -q \
-	-m timing_live
-test-timing: $(STAMP)
-	$(TIMING) tests/test_ros_faults_live.py || { \
-		echo "test-timing: running the failed timing_live tests once more, on new graphs"; \
-		$(TIMING) --last-failed tests/test_ros_faults_live.py; }
+	timeout --signal=INT --kill-after=30 $(TEST_LIMIT_S) $(BIN)/python -m pytest -q
 
 # every live fault test in one session, without a second chance
 test-faults: $(STAMP)

@@ -68,9 +68,9 @@ PID_INPUTS = [I.Fault("garbage-measurements", 1.0, 0.4), I.Fault("sensor-nan", 1
 
 
 def _host_trouble(inj, run) -> str | None:
-    """Why the host, not the graph, spoiled this run as an experiment, if it did: a garbage
-    sender starved below its minimum, or (no kill in the run) a plant tick gap over 0.25 s
-    (nothing in these faults stops the plant; a shared host once starved whole graphs)."""
+    """Why this run is no experiment of what it tests, if it is not: a garbage sender starved
+    below its minimum, or (no kill in the run) a plant tick gap over 0.25 s (nothing in these
+    faults stops the plant)."""
     for e in inj.events:
         if e.case in I.GARBAGE_TOPICS and e.garbage_sent < TOL["garbage_min_sent"]:
             return f"{e.case}: only {e.garbage_sent} garbage messages sent"
@@ -84,28 +84,23 @@ def _host_trouble(inj, run) -> str | None:
 
 def _faulted_run(d, faults, duration_s, rt_priority, ends_with, step_rad=STEP_RAD,
                  controller="mpc"):
-    """Run the faults on a realtime graph; once more if the host spoiled the first run
-    (:func:`_host_trouble`; the reason is printed). The graph's own failures are not retried."""
+    """Run the faults on one realtime graph and read its recording (no second run: a run the
+    host spoiled fails, saying why)."""
     sc = Scenario(controller=controller, duration_s=duration_s, step_rad=step_rad)
     if controller == "mpc":
         sc = replace(sc, mpc=replace(sc.mpc_config(), dtau_max_nm=DTAU_MAX_NM))
-    for attempt in (1, 2):
-        out = d / f"try{attempt}"
-        inj = I.FaultInjector(faults, rt_priority=rt_priority, cpu_window_s=1.0)
-        try:
-            res = L.run_graph(sc, mode="realtime", bag=out / "run.mcap", on_started=inj,
-                              rt_priority=rt_priority, log_dir=out / "logs")
-            ended = f"plant {res.plant_status.get('state')}"
-        except L.LaunchError as exc:
-            ended = str(exc)
-        print("\nrun ended:", ended.splitlines()[0], [(e.case, e.error) for e in inj.events])
-        assert ends_with in ended
-        run = read_run(out / "run.mcap")
-        trouble = _host_trouble(inj, run)
-        if trouble is None:
-            break
-        print(f"run {attempt}: host trouble ({trouble})" + ("; running again" if attempt == 1
-                                                           else "; giving up"))
+    inj = I.FaultInjector(faults, rt_priority=rt_priority, cpu_window_s=1.0)
+    try:
+        res = L.run_graph(sc, mode="realtime", bag=d / "run.mcap", on_started=inj,
+                          rt_priority=rt_priority, log_dir=d / "logs")
+        ended = f"plant {res.plant_status.get('state')}"
+    except L.LaunchError as exc:
+        ended = str(exc)
+    print("\nrun ended:", ended.splitlines()[0], [(e.case, e.error) for e in inj.events])
+    assert ends_with in ended
+    run = read_run(d / "run.mcap")
+    trouble = _host_trouble(inj, run)
+    assert trouble is None, f"the run is no experiment of its faults: {trouble}"
     reports = I.fault_report(run, inj, watchdog_s=WATCHDOG_S, dt_s=DT_S)
     print(I.format_report(reports))
     return inj, run, _by_case(reports)

@@ -62,7 +62,6 @@ def plant_speed(taus: np.ndarray, repeats: int) -> dict:
 
 def plant_accuracy(taus: np.ndarray, horizon_s: float) -> dict:
     from flexmpc_ros.model.erls import ErlsModel
-    from flexmpc_ros.model.integrator import reference_integrate
     from flexmpc_ros.model.plant import PlantEmulator
 
     n = int(round(horizon_s / 1e-3))
@@ -75,7 +74,7 @@ def plant_accuracy(taus: np.ndarray, horizon_s: float) -> dict:
     ys = np.array(ys)
     model = ErlsModel()
     t0 = time.perf_counter()
-    ref = reference_integrate(model, np.zeros(model.nstates), taus, 1e-3)
+    ref, cached = _cached_reference(model, taus, 1e-3)
     t_ref = time.perf_counter() - t0
     yr = np.array([model.outputs(x) for x in ref])
     return {
@@ -85,7 +84,50 @@ def plant_accuracy(taus: np.ndarray, horizon_s: float) -> dict:
         "accuracy_horizon_s": n * 1e-3,
         "reference": "scipy Radau IIA on the exact f, rtol 1e-10, atol 1e-12, restarted each 1 ms",
         "reference_wall_s": t_ref,
+        "reference_cached": cached,
     }
+
+
+def _cached_reference(model, taus: np.ndarray, dt_s: float):
+    """:func:`reference_integrate` from rest, kept on disk between runs: ``(states, cached)``.
+
+    The reference is slow (minutes per simulated second) and a pure function of the model
+    code, the parameters and the torques, so the cache key hashes exactly those: the source of
+    the modules that define ``f`` and the integration, the parameters, the torque profile and
+    the step. Any change to them computes it anew. ``FLEXMPC_CACHE_DIR`` (default
+    ``~/.cache/flexmpc_ros``) holds the files.
+    """
+    import hashlib
+    import inspect
+    import os
+    from pathlib import Path
+
+    from flexmpc_ros.model import elements, erls, integrator, kinematics
+
+    h = hashlib.sha256()
+    for mod in (elements, erls, integrator, kinematics):
+        h.update(inspect.getsource(mod).encode())
+    h.update(repr(model.params).encode())
+    h.update(np.ascontiguousarray(taus, dtype=float).tobytes())
+    h.update(repr(float(dt_s)).encode())
+    root = Path(os.environ.get("FLEXMPC_CACHE_DIR", Path.home() / ".cache" / "flexmpc_ros"))
+    path = root / f"reference-{h.hexdigest()[:32]}.npy"
+    if path.is_file():
+        try:
+            return np.load(path), True
+        except (OSError, ValueError):
+            pass                               # unreadable: compute it again
+    from flexmpc_ros.model.integrator import reference_integrate
+
+    ref = reference_integrate(model, np.zeros(model.nstates), taus, dt_s)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npy")
+        np.save(tmp, ref)
+        tmp.replace(path)
+    except OSError:
+        pass                                   # a read-only home: no cache, same figures
+    return ref, False
 
 
 def control_step_times(repeats: int) -> dict:
@@ -139,7 +181,7 @@ def run(args) -> int:
     out.update(control_step_times(args.repeats))
     _log(f"plant accuracy against the reference over {args.accuracy_horizon} s (slow) ...")
     out.update(plant_accuracy(taus, args.accuracy_horizon))
-    targets = {"plant_realtime_factor": (">=", 20.0), "plant_error_q_rad": ("<=", 1e-6),
+    targets = {"plant_step_us_median": ("<=", 30.0), "plant_error_q_rad": ("<=", 1e-6),
                "plant_error_u10_rel": ("<=", 0.01), "control_step_median_us": ("<=", 60.0),
                "control_step_p99_us": ("<=", 250.0)}
     out["targets"] = {k: {"op": op, "value": v,

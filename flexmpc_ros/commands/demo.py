@@ -1,5 +1,6 @@
 """flexmpc demo: the main job — MPC at 1 kHz, MPC at 100 Hz and PID on scenario S0, recorded to
-``bags/`` and compared against the paper's Table 2, with the overlay plot.
+``out/demo/bags/`` and compared against the paper's Table 2, with the overlay plot (the
+committed ``bags/`` hold reference recordings of the same runs).
 
 By default the three runs go over ROS 2 in lockstep mode (separate node processes, an isolated
 domain); ``--inprocess`` runs the same scenario without ROS 2.
@@ -20,7 +21,9 @@ RUNS = (
 
 def add_arguments(p) -> None:
     p.add_argument("--out", default="out/demo", metavar="DIR", help="table and plot go here")
-    p.add_argument("--bags", default="bags", metavar="DIR", help="recordings go here")
+    p.add_argument("--bags", default="out/demo/bags", metavar="DIR",
+                   help="recordings go here (the reference recordings in bags/ are kept as they "
+                        "are unless this names that folder)")
     p.add_argument("--duration", type=float, default=4.0, metavar="S")
     p.add_argument("--inprocess", action="store_true",
                    help="simulate in process instead of running the ROS 2 graph")

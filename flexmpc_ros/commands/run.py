@@ -117,6 +117,7 @@ def run(args) -> int:
             discovery=args.discovery, connect_timeout_s=args.connect_timeout,
             log_dir=args.log_dir, rt_priority=args.rt_priority, on_started=injector,
             layout=args.layout,
+            announce=lambda text: print(f"flexmpc run: {text}", file=sys.stderr, flush=True),
         )
     except L.LaunchError as exc:
         print(f"flexmpc run: error: {exc}", file=sys.stderr)

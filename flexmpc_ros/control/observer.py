@@ -249,6 +249,13 @@ def _kalman_update(A, B, C, D, L, x, u, y, use_y, from_prior, x_out, innov):
     return 1
 
 
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the Kalman update for float64 arrays."""
+    z = np.zeros((2, 2))
+    _kalman_update(z, z[:, :1].copy(), z.copy(), z[:, :1].copy(), z.copy(), np.zeros(2),
+                   np.zeros(1), np.zeros(2), True, False, np.empty(2), np.empty(2))
+
+
 def _finite(v: np.ndarray) -> bool:
     # One reduction instead of np.isfinite(...).all(): about 5 times faster on short vectors.
     # A sum that overflows counts as non-finite too, which is the safe side here.

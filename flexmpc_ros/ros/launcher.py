@@ -715,6 +715,7 @@ def run_graph(
     on_started=None,
     rt_priority: int | None = None,
     layout: str | None = None,
+    announce=None,
 ) -> RunResult:
     """Start the graph for ``scenario``, run it to the end, stop it; see the module docstring.
 
@@ -748,6 +749,9 @@ def run_graph(
         MPC graph: the observer and the controller in one process (:mod:`.composed`) or each
         in its own. Default: what ``on_started`` asks for in its ``layout`` attribute (the
         fault injector kills and stops one of them: ``processes``), else ``composed``.
+    announce : callable, optional
+        ``announce(text)`` once the processes are started: the domain id and the nodes, so
+        that a user can attach ``ros2 topic echo`` to the running graph.
 
     Returns
     -------
@@ -790,6 +794,14 @@ def run_graph(
     if run_timeout_s is None:
         run_timeout_s = 60.0 + scenario.duration_s * (2.0 if mode == "realtime" else 20.0)
 
+    # compiled kernels: built (or loaded from numba's cache) here once, so that the nodes,
+    # started together, load them instead of each compiling its own copy
+    from ..control.observer import warm_up as warm_observer
+    from ..model.kernel import warm_up as warm_plant
+
+    warm_plant()
+    warm_observer()
+
     own_logs = log_dir is None
     logs = Path(tempfile.mkdtemp(prefix="flexmpc_run_")) if own_logs else Path(log_dir)
     logs.mkdir(parents=True, exist_ok=True)
@@ -811,6 +823,13 @@ def run_graph(
                 if n in hosted and key.startswith("qos_overrides."):
                     argv += ["-p", f"{key}:={value}"]
             procs.start(pname, argv)
+
+        if announce is not None:
+            hosted = "; ".join(f"{p} (pid {procs.procs[p].pid}): {', '.join(n)}"
+                               for p, n in processes.items())
+            rng = procs.env.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "(default)")
+            announce(f"ROS_DOMAIN_ID={lease.domain_id} ROS_AUTOMATIC_DISCOVERY_RANGE={rng}; "
+                     f"processes: {hosted}")
 
         # ---- wait until connected
         expected = expected_matches(scenario.controller, mode, layout=layout)
