@@ -44,6 +44,8 @@ def s0_torque_profile():
 
 
 def plant_speed(taus: np.ndarray, repeats: int) -> dict:
+    """The emulator's step time on the S0 torque profile; the numpy reference path of the same
+    integrator is timed over its first 300 steps in the same run, as the baseline."""
     from flexmpc_ros.model.plant import PlantEmulator
 
     walls = []
@@ -53,11 +55,19 @@ def plant_speed(taus: np.ndarray, repeats: int) -> dict:
         for tau in taus:
             plant.step(float(tau), 1e-3)
         walls.append(time.perf_counter() - t0)
+    ref = PlantEmulator(backend="numpy")
+    n_ref = min(300, len(taus))
+    t0 = time.perf_counter()
+    for tau in taus[:n_ref]:
+        ref.step(float(tau), 1e-3)
+    numpy_us = (time.perf_counter() - t0) / n_ref * 1e6
     sim_s = len(taus) * 1e-3
     med = float(np.median(walls))
+    step_us = med / len(taus) * 1e6
     return {"plant_realtime_factor": sim_s / med, "plant_wall_s_median": med,
             "plant_wall_s_all": walls, "plant_sim_s": sim_s,
-            "plant_step_us_median": med / len(taus) * 1e6}
+            "plant_step_us_median": step_us, "plant_step_numpy_us": numpy_us,
+            "plant_speedup_vs_numpy": numpy_us / step_us}
 
 
 def plant_accuracy(taus: np.ndarray, horizon_s: float) -> dict:
@@ -213,6 +223,12 @@ def _emit(args, out: dict, t_start: float) -> int:
         shown = f"{v:12.4g}" if isinstance(v, (int, float)) and v is not None else f"{v!s:>12}"
         print(f"{k:36s} {shown}   target {t['op']} {t['value']:g}   "
               f"{'met' if t['met'] else 'NOT met'}")
+    if "plant_step_numpy_us" in out:
+        print(f"plant step: {out['plant_step_us_median']:.1f} us compiled, "
+              f"{out['plant_step_numpy_us']:.0f} us on the numpy path (same run): "
+              f"{out['plant_speedup_vs_numpy']:.1f} x; reference "
+              f"{'from the cache' if out.get('reference_cached') else 'computed'} in "
+              f"{out.get('reference_wall_s', 0.0):.1f} s")
     g = out.get("graph")
     if g:
         fl = g["floor"]

@@ -32,9 +32,10 @@ class PlantEmulator:
         Torque limit, gain error, torque and sensor noise, seed.
     q0_rad : float
         Initial crank angle (at rest, undeformed).
-    n_frozen, n_sub, corrector
+    n_frozen, n_sub, corrector, backend
         Integrator settings (see :mod:`flexmpc_ros.model.integrator`): frozen-coefficient
-        intervals per period, Pade sub-steps per interval, predictor-corrector on/off.
+        intervals per period, Pade sub-steps per interval, predictor-corrector on/off, the
+        compiled kernel or the numpy reference path.
 
     Attributes
     ----------
@@ -57,12 +58,13 @@ class PlantEmulator:
         n_frozen: int = 1,
         n_sub: int = 2,
         corrector: bool = True,
+        backend: str = "compiled",
     ):
         self.params = params or PlantParams()
         self.actuator = actuator or ActuatorSensorConfig()
         self.model = ErlsModel(self.params)
         self.integrator = FrozenTangentIntegrator(self.model, n_frozen=n_frozen, n_sub=n_sub,
-                                                  corrector=corrector)
+                                                  corrector=corrector, backend=backend)
         self.nstates = self.model.nstates
         self.q0_rad = float(q0_rad)
         self.reset()
