@@ -97,6 +97,30 @@ def test_non_finite_state_is_refused_by_the_compiled_path_too():
         FrozenTangentIntegrator(model, backend="compiled").step(x, 0.0, DT_S)
 
 
+@pytest.mark.parametrize("params", [PlantParams(), PlantParams(erls_zeroed="A_rotation"),
+                                    PlantParams(n_el_crank=2, n_el_coupler=2, n_el_follower=4)],
+                         ids=["default", "hub-erls", "refined-mesh"])
+def test_compiled_f_equals_the_model_f(params):
+    """The compiled right-hand side the benchmark's reference integrates is ErlsModel.f."""
+    from flexmpc_ros.model.integrator import pade_poles
+
+    model = ErlsModel(params)
+    kern = kernel.CompiledStep(model, *pade_poles(3, 4))
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x = rng.standard_normal(model.nstates) * 1e-4
+        x[-1] = rng.uniform(-1.0, 1.0)
+        x[model.ndof - 1] = rng.uniform(-3.0, 3.0)
+        tau = rng.uniform(-5.0, 5.0)
+        want = model.f(x, tau)
+        np.testing.assert_allclose(kern.f(x, tau), want, rtol=0,
+                                   atol=1e-12 * np.max(np.abs(want)))
+    x = np.zeros(model.nstates)
+    x[-1] = 3.0                                    # beyond the dead point
+    with pytest.raises(ValueError):
+        kern.f(x, 0.0)
+
+
 def test_bad_backend_is_refused():
     with pytest.raises(ValueError, match="backend"):
         FrozenTangentIntegrator(ErlsModel(), backend="fortran")

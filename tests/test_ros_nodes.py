@@ -192,7 +192,8 @@ def test_realtime_controller_answers_stale_estimates_with_the_safe_command(ctx):
 
     node = MpcNode(context=ctx, start_parameter_services=False, parameter_overrides=[
         Parameter("mode", value="realtime"), Parameter("safe_command", value="hold"),
-        Parameter("stale_after_s", value=0.005)])
+        # 50 ms: a fresh estimate stays fresh while the test process is preempted
+        Parameter("stale_after_s", value=0.05)])
     cmds = _capture(node)
     blocks = build_blocks(Scenario(), with_plant=False)
     nominal = ErlsModel(blocks.scenario.model)
@@ -206,7 +207,7 @@ def test_realtime_controller_answers_stale_estimates_with_the_safe_command(ctx):
         node.take_input(est_codec.encode(time.time_ns(), msg["position"], msg["velocity"]))
         fresh = cmds[-1].effort[0]
         assert fresh != 0.0
-        old = time.time_ns() - 50_000_000  # 50 ms old
+        old = time.time_ns() - 200_000_000  # 200 ms old
         node.take_input(est_codec.encode(old, msg["position"], msg["velocity"]))
         assert node.n_stale == 1 and cmds[-1].effort[0] == fresh  # "hold"
         assert cmds[-1].stamp_ns == old
@@ -223,8 +224,8 @@ def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_comma
 
     node = MpcNode(context=ctx, start_parameter_services=False, parameter_overrides=[
         Parameter("mode", value="realtime"), Parameter("mpc.dtau_max_nm", value=1.0),
-        # 15 ms: a pause of the test between two estimates is no gap
-        Parameter("stale_after_s", value=0.015)])
+        # 50 ms: a pause of the test between two estimates is no gap
+        Parameter("stale_after_s", value=0.05)])
     cmds = _capture(node)
     blocks = build_blocks(Scenario(), with_plant=False)
     nominal = ErlsModel(blocks.scenario.model)
@@ -258,7 +259,7 @@ def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_comma
             t6 = estimate(t6)
         assert t6 > 2.0 and node.n_plant_torque_plans == 2, t6
         # a stale estimate gets the safe zero; it answers an old stamp, the plant keeps t6
-        node.take_input(est_codec.encode(time.time_ns() - 50_000_000, msg["position"],
+        node.take_input(est_codec.encode(time.time_ns() - 200_000_000, msg["position"],
                                         msg["velocity"], np.zeros(len(names))))
         assert cmds[-1].effort[0] == 0.0 and node.n_stale == 1
         t7 = estimate(t6)
@@ -269,7 +270,7 @@ def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_comma
         assert node.n_resumes == 0
         # after a gap in the estimates our last command is too old to be applied: only the
         # plant's torque bounds the move (t8 + 1.5 reported: up to t8 + 2.5, not t8 + 1)
-        time.sleep(0.05)
+        time.sleep(0.12)
         t9 = estimate(t8 + 1.5)
         assert node.n_resumes == 1
         assert t9 > t8 + 1.0 + 1e-6 and abs(t9 - (t8 + 1.5)) <= 1.0 + 1e-9, (t8, t9)

@@ -92,7 +92,8 @@ def plant_accuracy(taus: np.ndarray, horizon_s: float) -> dict:
         "plant_error_u10_rel": float(np.max(np.abs(ys[:, 1] - yr[:, 1]))
                                      / np.max(np.abs(yr[:, 1]))),
         "accuracy_horizon_s": n * 1e-3,
-        "reference": "scipy Radau IIA on the exact f, rtol 1e-10, atol 1e-12, restarted each 1 ms",
+        "reference": "scipy Radau IIA on the exact f (compiled), rtol 1e-10, atol 1e-12, "
+                     "restarted each 1 ms",
         "reference_wall_s": t_ref,
         "reference_cached": cached,
     }
@@ -112,10 +113,10 @@ def _cached_reference(model, taus: np.ndarray, dt_s: float):
     import os
     from pathlib import Path
 
-    from flexmpc_ros.model import elements, erls, integrator, kinematics
+    from flexmpc_ros.model import elements, erls, integrator, kernel, kinematics
 
     h = hashlib.sha256()
-    for mod in (elements, erls, integrator, kinematics):
+    for mod in (elements, erls, integrator, kernel, kinematics):
         h.update(inspect.getsource(mod).encode())
     h.update(repr(model.params).encode())
     h.update(np.ascontiguousarray(taus, dtype=float).tobytes())
@@ -127,9 +128,11 @@ def _cached_reference(model, taus: np.ndarray, dt_s: float):
             return np.load(path), True
         except (OSError, ValueError):
             pass                               # unreadable: compute it again
-    from flexmpc_ros.model.integrator import reference_integrate
+    from flexmpc_ros.model.integrator import pade_poles, reference_integrate
+    from flexmpc_ros.model.kernel import CompiledStep
 
-    ref = reference_integrate(model, np.zeros(model.nstates), taus, dt_s)
+    f = CompiledStep(model, *pade_poles(3, 4)).f    # the same equations, compiled
+    ref = reference_integrate(model, np.zeros(model.nstates), taus, dt_s, f=f)
     try:
         root.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npy")

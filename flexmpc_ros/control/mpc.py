@@ -1064,7 +1064,9 @@ class MpcController:
         rng = None
         if first_range_nm is not None:
             try:
-                a_lo, a_hi = (float(v) for v in first_range_nm)
+                if len(first_range_nm) != 2:
+                    raise ValueError
+                a_lo, a_hi = float(first_range_nm[0]), float(first_range_nm[1])
             except (TypeError, ValueError):
                 raise ValueError(f"first_range_nm must be (lo, hi), got {first_range_nm!r}") \
                     from None

@@ -233,6 +233,7 @@ def reference_integrate(
     dt_s: float,
     rtol: float = 1e-10,
     atol: float = 1e-12,
+    f=None,
 ) -> np.ndarray:
     """Tight-tolerance reference: Radau IIA (scipy) on the exact ``f``, period by period.
 
@@ -240,6 +241,9 @@ def reference_integrate(
     ----------
     taus : ndarray, shape ``(N,)``
         Torque held over each period [N m].
+    f : callable, optional
+        ``f(x, tau)``; default ``model.f``. The compiled one of the same equations
+        (``CompiledStep(model, ...).f``, tested equal to ``model.f``) is about 20 times faster.
 
     Returns
     -------
@@ -252,12 +256,13 @@ def reference_integrate(
     out = np.empty((len(taus) + 1, n))
     out[0] = x0
     x = np.asarray(x0, dtype=float)
+    f = model.f if f is None else f
     scale = np.ones(n)
     scale[: model.ndof] = 1.0
     for k, tau in enumerate(taus):
         tau = float(tau)
         sol = solve_ivp(
-            lambda t, y, tau=tau: model.f(y, tau), (0.0, dt_s), x, method="Radau",
+            lambda t, y, tau=tau: f(y, tau), (0.0, dt_s), x, method="Radau",
             rtol=rtol, atol=atol * scale,
         )
         if not sol.success:

@@ -300,13 +300,8 @@ def _frozen_pass(x, x_m, ddq_m, tau, H, n_sub, n, alpha, beta, J_m, eq, poles, r
 
 
 @numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
-def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
-    """One emulator step on the packed arrays of :class:`CompiledStep` (a status).
-
-    ``io`` is ``[x (2 ndof) | acc (ndof) | y (3)]``: the state and the previous interval's
-    mean acceleration in; the new state, acceleration and outputs ``[q_encoder, u10_local,
-    u9_local]`` out (only on ``OK``).
-    """
+def _unpack(fc, ic):
+    """Views of the constants packed by :class:`CompiledStep` into ``fc`` and ``ic``."""
     n, zero_by, i_ua, i_u9, i_u10, n_nodes, n_rot, n_ent = (
         ic[0], ic[1] != 0, ic[2], ic[3], ic[4], ic[5], ic[6], ic[7])
     nd = n + 1
@@ -335,6 +330,71 @@ def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
     nodes_s = fc[o:o + n_nodes]
     o += n_nodes
     coef = fc[o:o + 20 * n_ent].reshape((4, 5, n_ent))
+    return (n, zero_by, i_ua, i_u9, i_u10, link_off, ent_i, ent_j, nodes_i, rot_rows, rot_link,
+            alpha, beta, J_m, q_dead, cos_by_min, lengths, poles, residues, eq, nodes_s, coef)
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _f(x, tau, fc, ic, out):
+    """``x' = f(x, tau)`` of the ERLS equations into ``out`` (as ErlsModel.f); a status."""
+    (n, zero_by, _i_ua, _i_u9, _i_u10, link_off, ent_i, ent_j, nodes_i, rot_rows, rot_link,
+     alpha, beta, J_m, q_dead, cos_by_min, lengths, _poles, _residues, eq, nodes_s,
+     coef) = _unpack(fc, ic)
+    nd = n + 1
+    ang = np.empty(9)
+    st = _angles(x[2 * nd - 1], lengths, q_dead, zero_by, cos_by_min, ang)
+    if st != OK:
+        return st
+    M = np.zeros((nd, nd))
+    K = np.zeros((nd, nd))
+    G1 = np.zeros((nd, nd))
+    G2 = np.zeros((nd, nd))
+    S = np.zeros(nd)
+    S2 = np.zeros(nd)
+    _configuration(ang, lengths, link_off, ent_i, ent_j, coef, nodes_i, nodes_s, rot_rows,
+                   rot_link, M, K, G1, G2, S, S2)
+    dq = x[n]
+    uf = np.zeros(nd)
+    duf = np.zeros(nd)
+    uf[:n] = x[nd:nd + n]
+    duf[:n] = x[:n]
+    MS = M @ S
+    G1u = G1 @ uf
+    Mdu = M @ duf
+    h = (M @ S2) * dq * dq + 2.0 * dq * (G1 @ duf) + dq * dq * (G2 @ uf)
+    A = np.empty((nd, nd))
+    A[:n, :n] = M[:n, :n]
+    A[:n, n] = MS[:n] + G1u[:n]
+    A[n, :n] = MS[:n]
+    A[n, n] = S @ MS + S @ G1u + J_m
+    r = h + alpha * Mdu
+    full = r + beta * (K @ duf) + K @ uf
+    b = np.empty(nd)
+    b[:n] = -full[:n]
+    b[n] = -(S @ r)
+    for i in range(nd):
+        b[i] += tau * eq[i]
+    acc = np.linalg.solve(A, b)
+    for i in range(nd):
+        if not math.isfinite(acc[i]):
+            return NOT_FINITE
+    out[:nd] = acc
+    out[nd:] = x[:nd]
+    return OK
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
+    """One emulator step on the packed arrays of :class:`CompiledStep` (a status).
+
+    ``io`` is ``[x (2 ndof) | acc (ndof) | y (3)]``: the state and the previous interval's
+    mean acceleration in; the new state, acceleration and outputs ``[q_encoder, u10_local,
+    u9_local]`` out (only on ``OK``).
+    """
+    (n, zero_by, i_ua, i_u9, i_u10, link_off, ent_i, ent_j, nodes_i, rot_rows, rot_link,
+     alpha, beta, J_m, q_dead, cos_by_min, lengths, poles, residues, eq, nodes_s,
+     coef) = _unpack(fc, ic)
+    nd = n + 1
 
     H = dt_s / n_frozen
     xc = io[:2 * nd].copy()
@@ -432,6 +492,19 @@ class CompiledStep:
         ]).astype(float)
         self._nd = model.ndof
         self._y0 = np.zeros(3)
+
+    def f(self, x, tau):
+        """``f(x, tau)`` compiled (the equations of ``ErlsModel.f``); ``DeadPointError`` or
+        ``FloatingPointError`` where the model would raise."""
+        out = np.empty(2 * self._nd)
+        st = _f(np.asarray(x, dtype=float), float(tau), self._fc, self._ic, out)
+        if st == OUT_OF_RANGE:
+            from flexmpc_ros.model.kinematics import DeadPointError
+
+            raise DeadPointError(f"q = {x[-1]!r} rad is outside the model's valid range")
+        if st != OK:
+            raise FloatingPointError("f is not finite")
+        return out
 
     def step(self, x, tau, dt_s, n_frozen, n_sub, corrector, acc):
         nd = self._nd

@@ -4,8 +4,8 @@ The two stay separate rclpy nodes (own names, parameters, diagnostics; the obser
 publishes ``/flexmpc/state_estimate`` for the recorder and anyone else), sharing one process
 and one executor. What they would send each other through the middleware they hand over
 directly: each estimate (the state vector the controller would decode from the message) goes
-to the controller before it is published, and each command, serialized, to the observer right
-after it is published. That saves a process (its executor,
+to the controller before it is published, and each command to the observer right after it is
+published. That saves a process (its executor,
 timers and middleware threads) and one hop on the control path, so that measurement ->
 command costs one round trip through the middleware plus the computation: the layout the
 launcher uses by default (``flexmpc run --layout composed``).
@@ -28,7 +28,7 @@ def compose():
         estimate_sink=lambda stamp, x, tau: box["controller"].take_estimate(stamp, x, tau),
         local_commands=True)
     try:
-        controller = MpcNode(local_input=True, command_sink=observer.take_command)
+        controller = MpcNode(local_input=True, command_sink=observer.note_command)
     except BaseException:
         observer.destroy_node()
         raise

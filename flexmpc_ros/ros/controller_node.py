@@ -109,9 +109,9 @@ class ControllerBase(FlexNode):
     """What the MPC and PID nodes share: reference, safe command, parking, diagnostics."""
 
     def _setup_common(self, input_topic: str, local_input: bool = False, command_sink=None):
-        """Publisher, reference and input; ``local_input``: the input is handed to
-        :meth:`take_input` in-process (no subscription); ``command_sink(data)`` gets every
-        serialized command right after it is published."""
+        """Publisher, reference and input; ``local_input``: the input is handed over
+        in-process (no subscription); ``command_sink(stamp, tau)`` gets every command right
+        after it is published."""
         self.cmd_codec = JointStateCodec(T.COMMAND_NAMES)
         qo = common.QOS_OVERRIDES()
         self.pub_cmd = self.create_publisher(
@@ -181,10 +181,9 @@ class ControllerBase(FlexNode):
             self.cfg = upd
 
     def _publish(self, stamp: int, tau: float) -> None:
-        data = self.cmd_codec.encode(stamp, None, None, [tau])
-        self.pub_cmd.publish(data)
+        self.pub_cmd.publish(self.cmd_codec.encode(stamp, None, None, [tau]))
         if self._command_sink is not None:
-            self._command_sink(data)
+            self._command_sink(stamp, tau)
         self.last_cmd = tau
         self.n_cmd += 1
         self.rate.tick()

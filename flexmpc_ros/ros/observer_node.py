@@ -110,7 +110,7 @@ class ObserverNode(FlexNode):
         estimate is handed to ``estimate_sink(stamp, x_hat, tau_plant)`` before it is
         published, so the controller answers without a middleware hop.
     local_commands : bool
-        Composed: the controller hands its commands to :meth:`take_command`; no
+        Composed: the controller hands its commands to :meth:`note_command`; no
         ``/flexmpc/torque_command`` subscription.
     """
 
@@ -184,21 +184,27 @@ class ObserverNode(FlexNode):
 
     # ------------------------------------------------------------------ inputs
     def take_command(self, data: bytes) -> None:
-        """A serialized torque command (from the subscription, or handed over in-process)."""
+        """A serialized torque command from the ``/flexmpc/torque_command`` subscription."""
         try:
             m = self.cmd_codec.decode(data)
         except CdrError:
             self.n_bad_commands += 1
             return
-        if m.names != T.COMMAND_NAMES or m.effort.shape[0] != 1 or not math.isfinite(
-            float(m.effort[0])
-        ):
+        if m.names != T.COMMAND_NAMES or m.effort.shape[0] != 1:
             self.n_bad_commands += 1
             return
-        self.commands[m.stamp_ns] = float(m.effort[0])
+        self.note_command(m.stamp_ns, float(m.effort[0]))
+
+    def note_command(self, stamp: int, tau: float) -> None:
+        """The torque ``tau`` commanded for the measurement stamped ``stamp`` (from the topic,
+        or handed over by the controller composed with this node)."""
+        if not math.isfinite(tau):
+            self.n_bad_commands += 1
+            return
+        self.commands[stamp] = tau
         while len(self.commands) > 64:
             self.commands.popitem(last=False)
-        if self.pending is not None and self._needed_stamp() == m.stamp_ns:
+        if self.pending is not None and self._needed_stamp() == stamp:
             self.pending, pending = None, self.pending
             self._process(*pending)
 
