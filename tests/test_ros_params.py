@@ -302,6 +302,15 @@ def test_expected_matches_of_the_composed_layout():
         L.graph_processes("mpc", "threads")
 
 
+def test_cpu_plan_separates_the_plant_from_the_controller_side():
+    names = L.graph_processes("mpc", "composed")
+    assert L.cpu_plan(names, [0, 1]) == {"recorder": 0, L.COMPOSED: 1, "plant": 0}
+    assert L.cpu_plan(names, [4, 2, 7]) == {"recorder": 7, L.COMPOSED: 4, "plant": 2}
+    two = L.graph_processes("mpc", "processes")
+    assert L.cpu_plan(two, [0, 1])["observer"] == L.cpu_plan(two, [0, 1])["controller"] == 1
+    assert L.cpu_plan(names, [3]) == {}
+
+
 def test_domain_leases_are_exclusive():
     a = L.lease_domain(probe_s=0.0, candidates=range(200, 206))
     b = L.lease_domain(probe_s=0.0, candidates=range(200, 206))

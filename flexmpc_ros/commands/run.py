@@ -54,6 +54,9 @@ def add_arguments(p) -> None:
                    help="realtime mode: SCHED_FIFO priority of the node threads (plant N+2, "
                         "controllers N+1, recorder N) where permitted; 0: normal scheduling "
                         "(default 20)")
+    p.add_argument("--no-pin", action="store_true",
+                   help="realtime mode: leave the processes to the scheduler instead of binding "
+                        "the plant and the controller side to a CPU each")
     p.add_argument("--layout", choices=("composed", "processes"), default=None,
                    help="MPC graph: observer and controller nodes composed in one process "
                         "(the default) or each in its own process (the default with --inject: "
@@ -116,7 +119,7 @@ def run(args) -> int:
             scenario, mode=args.mode, bag=bag, overrides=overrides, domain_id=args.domain_id,
             discovery=args.discovery, connect_timeout_s=args.connect_timeout,
             log_dir=args.log_dir, rt_priority=args.rt_priority, on_started=injector,
-            layout=args.layout,
+            layout=args.layout, pin=not args.no_pin,
             announce=lambda text: print(f"flexmpc run: {text}", file=sys.stderr, flush=True),
         )
     except L.LaunchError as exc:
@@ -156,7 +159,10 @@ def run(args) -> int:
             except ValueError:
                 pass
     out["fault"] = res.fault
-    out["rt_priority"] = args.rt_priority if res.mode == "realtime" and not res.notes else 0
+    fifo_failed = any(n.startswith("SCHED_FIFO") for n in res.notes)
+    out["rt_priority"] = args.rt_priority if res.mode == "realtime" and not fifo_failed else 0
+    out["cpu_pinned"] = res.mode == "realtime" and not args.no_pin and not any(
+        n.startswith("CPU binding") for n in res.notes)
     for note in res.notes:
         print(f"flexmpc run: note: {note}", file=sys.stderr)
     status_code = 0 if res.fault is None else 1

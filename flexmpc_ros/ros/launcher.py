@@ -716,6 +716,7 @@ def run_graph(
     rt_priority: int | None = None,
     layout: str | None = None,
     announce=None,
+    pin: bool = True,
 ) -> RunResult:
     """Start the graph for ``scenario``, run it to the end, stop it; see the module docstring.
 
@@ -749,6 +750,9 @@ def run_graph(
         MPC graph: the observer and the controller in one process (:mod:`.composed`) or each
         in its own. Default: what ``on_started`` asks for in its ``layout`` attribute (the
         fault injector kills and stops one of them: ``processes``), else ``composed``.
+    pin : bool
+        Realtime mode: bind each process to a CPU (:func:`cpu_plan`), where the machine has
+        two or more.
     announce : callable, optional
         ``announce(text)`` once the processes are started: the domain id and the nodes, so
         that a user can attach ``ros2 topic echo`` to the running graph.
@@ -847,8 +851,11 @@ def run_graph(
                     f"logs in {logs}")
         connect_s = time.monotonic() - t0
         rt_problems: list[str] = []
+        pin_problems: list[str] = []
         if mode == "realtime" and rt_priority:
             rt_problems = set_realtime_priority(procs, int(rt_priority))
+        if mode == "realtime" and pin:
+            pin_problems = pin_cpus(procs, cpu_plan(processes, os.sched_getaffinity(0)))
         # an on_started hook's own participants join before the loop starts: a participant
         # joining a running graph stalled the plant up to 0.34 s (Fast DDS discovery)
         prepare = getattr(on_started, "prepare", None)
@@ -913,6 +920,8 @@ def run_graph(
         ok = True
         codes["plant"] = plant.poll()
         notes = [f"SCHED_FIFO not set: {rt_problems[0]}"] if rt_problems else []
+        if pin_problems:
+            notes.append(f"CPU binding not set: {pin_problems[0]}")
         return RunResult(str(bag), lease.domain_id, mode, scenario.controller, wall_s,
                          connect_s, codes, str(logs), plant_status,
                          plant_status.get("fault") if plant.poll() == EXIT_PLANT_FAULT else None,
@@ -950,6 +959,49 @@ def set_realtime_priority(procs: ProcessSet, base: int) -> list[str]:
             try:
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
             except (OSError, AttributeError) as exc:
+                problems.append(f"{name}: {exc}")
+                break
+    return problems
+
+
+def cpu_plan(process_names: Iterable[str], cpus: Iterable[int]) -> dict[str, int]:
+    """Which CPU each realtime process runs on: the plant on one, the controller side on
+    another, the recorder on a third if there is one, else beside the plant (whose priority is
+    higher, so the recorder takes what the plant leaves). Empty with fewer than two CPUs."""
+    cpus = sorted(cpus)
+    if len(cpus) < 2:
+        return {}
+    plan = {}
+    for name in process_names:
+        if name == "plant":
+            plan[name] = cpus[0]
+        elif name == "recorder":
+            plan[name] = cpus[2] if len(cpus) > 2 else cpus[0]
+        else:                                   # observer, controller, pid, composed
+            plan[name] = cpus[1]
+    return plan
+
+
+def pin_cpus(procs: ProcessSet, plan: Mapping[str, int]) -> list[str]:
+    """Bind every thread of each planned process to its CPU; returns the problems.
+
+    Each process then keeps its caches and the plant and the controller never wait for each
+    other's core: less CPU per period and a shorter latency tail (docs/design.md, "The realtime
+    budget")."""
+    problems = []
+    for name, cpu in plan.items():
+        p = procs.procs.get(name)
+        if p is None:
+            continue
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{p.pid}/task")]
+        except OSError as exc:
+            problems.append(f"{name}: {exc}")
+            continue
+        for tid in tids:
+            try:
+                os.sched_setaffinity(tid, {cpu})
+            except OSError as exc:
                 problems.append(f"{name}: {exc}")
                 break
     return problems
