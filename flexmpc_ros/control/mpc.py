@@ -96,6 +96,7 @@ import math
 import time
 from dataclasses import dataclass, field, fields, replace
 
+import numba
 import numpy as np
 import osqp
 import scipy.linalg
@@ -107,6 +108,48 @@ from flexmpc_ros.model.linear import LinearSystem
 #: OSQP treats bounds at or beyond this magnitude as infinite.
 OSQP_INFTY = float(osqp.constant("OSQP_INFTY"))
 _SOLVED = (int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
+
+
+@numba.njit(cache=True, nogil=True)
+def _assemble_qp_vectors(Gz, z, kb, u0, l0, FsE, lsE, usE, soft0, u_prev, qv_head, lo, up):
+    """The QP's linear cost and bounds of one step, in place (compiled: a dozen small numpy
+    operations cost more in call overhead than in arithmetic).
+
+    ``qv_head = Gz z``; the input and move box rows ``lo, up[:2 hc] = kb u_prev + (l0, u0)``;
+    the soft-constraint rows ``lo, up[soft0:] = (lsE, usE) - FsE z[:ns]``."""
+    for i in range(Gz.shape[0]):
+        s = 0.0
+        for j in range(Gz.shape[1]):
+            s += Gz[i, j] * z[j]
+        qv_head[i] = s
+    for i in range(kb.shape[0]):
+        b = kb[i] * u_prev
+        lo[i] = b + l0[i]
+        up[i] = b + u0[i]
+    for i in range(FsE.shape[0]):
+        s = 0.0
+        for j in range(FsE.shape[1]):
+            s += FsE[i, j] * z[j]
+        lo[soft0 + i] = lsE[i] - s
+        up[soft0 + i] = usE[i] - s
+
+
+@numba.njit(cache=True, nogil=True)
+def _plan_outputs(M, v, Yz, z, n_head):
+    """The plan's torque moves ``M v`` and its predicted outputs ``Yz z[:n_head]``."""
+    du = np.empty(M.shape[0])
+    for i in range(M.shape[0]):
+        s = 0.0
+        for j in range(v.shape[0]):
+            s += M[i, j] * v[j]
+        du[i] = s
+    y = np.empty(Yz.shape[0])
+    for i in range(Yz.shape[0]):
+        s = 0.0
+        for j in range(n_head):
+            s += Yz[i, j] * z[j]
+        y[i] = s
+    return du, y
 #: ``time_limit`` OSQP uses when none is wanted (it rejects 0).
 _NO_TIME_LIMIT_S = 1e10
 
@@ -857,8 +900,6 @@ class MpcController:
         self._u0 = e2 * np.concatenate([np.full(hc, tmax), np.full(hc, dmax)])
         self._kb = -e2 * np.concatenate([a_tau, m])
         self._E_box0, self._m0 = float(E[hc]), float(m[0])
-        self._lb = np.empty(2 * hc)
-        self._ub = np.empty(2 * hc)
 
         def scaled(e, b):
             out = e * np.where(np.isfinite(b), b, 0.0)
@@ -877,7 +918,12 @@ class MpcController:
             self._FsE = np.zeros((0, self._ns))
             self._lsE = self._usE = np.zeros(0)
         self._qv = np.zeros(nv)
-        self._qv_head = self._qv[:hc]                 # contiguous view: np.dot writes into it
+        self._qv_head = self._qv[:hc]                 # contiguous view: the cost's moves part
+        # compile (or load from numba's cache) the vector assembly now, not in a period
+        _assemble_qp_vectors(self._Gz, self._z, self._kb, self._u0, self._l0, self._FsE,
+                             self._lsE, self._usE, self._soft0, 0.0, np.zeros(hc),
+                             np.zeros(self._m), np.zeros(self._m))
+        _plan_outputs(self._M, np.zeros(hc), self._Yz, self._z, self._z.shape[0] - 1)
         self._hc, self._hp = hc, hp
         Pd = np.zeros((nv, nv))
         Pd[:hc, :hc] = Pm
@@ -1091,14 +1137,9 @@ class MpcController:
         z[nx] = u_prev
         z[-1] = r
         qv, lo, up = self._qv, self._l, self._u
-        np.dot(self._Gz, z, out=self._qv_head)
+        _assemble_qp_vectors(self._Gz, z, self._kb, self._u0, self._l0, self._FsE, self._lsE,
+                             self._usE, self._soft0, u_prev, self._qv_head, lo, up)
         tmax, dmax = self._tau_max, self._dtau_max
-        h2 = 2 * hc
-        lb, ub = self._lb, self._ub
-        np.multiply(self._kb, u_prev, out=lb)
-        np.add(lb, self._u0, out=ub)
-        np.add(lb, self._l0, out=lo[:h2])
-        up[:h2] = ub
         # first move: if tau_prev is further than dtau_max outside the limits, let it return
         # straight to the nearest limit (the box row of dtau_0 widens)
         d_lo, d_hi = min(-dmax, tmax - u_prev), max(dmax, -tmax - u_prev)
@@ -1106,11 +1147,6 @@ class MpcController:
             d_lo, d_hi = max(d_lo, rng[0] - u_prev), min(d_hi, rng[1] - u_prev)
         lo[hc] = self._E_box0 * (d_lo - self._m0 * u_prev)
         up[hc] = self._E_box0 * (d_hi - self._m0 * u_prev)
-        k0 = self._soft0
-        if k0 < self._m:
-            fs = self._FsE @ z[: nx + 1]
-            np.subtract(self._lsE, fs, out=lo[k0:])      # -OSQP_INFTY - fs stays -1e30
-            np.subtract(self._usE, fs, out=up[k0:])
 
         t0 = time.perf_counter()
         ext = self._ext
@@ -1138,7 +1174,7 @@ class MpcController:
 
         v = sol[:hc]
         z[nx + 1: nx + 1 + hc] = v
-        du = self._M @ v
+        du, y_pred = _plan_outputs(self._M, v, self._Yz, z, z.shape[0] - 1)
         if self._m0:
             du[0] -= u_prev
         du.flags.writeable = False                    # shared by the result and the plan
@@ -1150,7 +1186,6 @@ class MpcController:
         self._plan_age = 0
         self.consecutive_failures = 0
         self._u_last = tau
-        y_pred = self._Yz @ z[:-1]
         sq = max(float(sol[self._jq]) * self._sq_scale, 0.0) if self._has_q else 0.0
         su = max(float(sol[self._ju]) * self._su_scale, 0.0) if self._has_u else 0.0
         smax = max(sq, su / self._cfg.u10_max_m) if self._has_u else sq

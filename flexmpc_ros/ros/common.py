@@ -153,28 +153,29 @@ QOS_OVERRIDES = QoSOverridingOptions.with_default_policies
 
 # ---------------------------------------------------------------------- statistics
 class RateMeter:
-    """Events per second over a sliding window of wall time (steady clock)."""
+    """Events per second over about the last ``window_s`` of wall time (steady clock).
+
+    :meth:`tick` only counts (it runs once per period); :meth:`rate_hz` keeps a snapshot of
+    the count at each call and divides the events since the oldest snapshot within the window
+    by the time between them, so the figure is as fresh as the calls that read it.
+    """
 
     def __init__(self, window_s: float = 1.0):
         self.window_s = float(window_s)
-        self._t: deque[float] = deque()
         self.count = 0
+        self._marks: deque[tuple[float, int]] = deque()
 
     def tick(self, t: float | None = None) -> None:
-        t = time.monotonic() if t is None else t
-        self._t.append(t)
         self.count += 1
-        while self._t and t - self._t[0] > self.window_s:
-            self._t.popleft()
 
     def rate_hz(self, now: float | None = None) -> float:
         now = time.monotonic() if now is None else now
-        while self._t and now - self._t[0] > self.window_s:
-            self._t.popleft()
-        if len(self._t) < 2:
-            return 0.0
-        span = self._t[-1] - self._t[0]
-        return (len(self._t) - 1) / span if span > 0 else 0.0
+        marks = self._marks
+        marks.append((now, self.count))
+        while len(marks) > 2 and now - marks[1][0] >= self.window_s:
+            marks.popleft()
+        t0, c0 = marks[0]
+        return (self.count - c0) / (now - t0) if now > t0 else 0.0
 
 
 class Samples:
