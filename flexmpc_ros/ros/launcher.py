@@ -941,15 +941,14 @@ def run_graph(
 RT_OFFSETS = {"plant": 2, "controller": 1, "observer": 1, COMPOSED: 1, "pid": 1, "recorder": 0}
 
 
-def set_realtime_priority(procs: ProcessSet, base: int) -> list[str]:
-    """Give every thread of the node processes a SCHED_FIFO priority (``base`` + offset).
-
-    Returns the problems (empty when all succeeded); needs CAP_SYS_NICE (root). The kernel's
-    RT throttling (``sched_rt_runtime_us``) still leaves the rest of the machine its share.
-    """
+def _for_each_thread(procs: ProcessSet, settings: Mapping[str, Any], apply) -> list[str]:
+    """``apply(tid, value)`` on every thread of each process named in ``settings``; returns the
+    problems (the first one per process)."""
     problems = []
-    for name, p in procs.procs.items():
-        prio = base + RT_OFFSETS.get(name, 0)
+    for name, value in settings.items():
+        p = procs.procs.get(name)
+        if p is None:
+            continue
         try:
             tids = [int(t) for t in os.listdir(f"/proc/{p.pid}/task")]
         except OSError as exc:
@@ -957,11 +956,22 @@ def set_realtime_priority(procs: ProcessSet, base: int) -> list[str]:
             continue
         for tid in tids:
             try:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+                apply(tid, value)
             except (OSError, AttributeError) as exc:
                 problems.append(f"{name}: {exc}")
                 break
     return problems
+
+
+def set_realtime_priority(procs: ProcessSet, base: int) -> list[str]:
+    """Give every thread of the node processes a SCHED_FIFO priority (``base`` + offset).
+
+    Returns the problems (empty when all succeeded); needs CAP_SYS_NICE (root). The kernel's
+    RT throttling (``sched_rt_runtime_us``) still leaves the rest of the machine its share.
+    """
+    return _for_each_thread(
+        procs, {name: base + RT_OFFSETS.get(name, 0) for name in procs.procs},
+        lambda tid, prio: os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio)))
 
 
 def cpu_plan(process_names: Iterable[str], cpus: Iterable[int]) -> dict[str, int]:
@@ -988,23 +998,7 @@ def pin_cpus(procs: ProcessSet, plan: Mapping[str, int]) -> list[str]:
     Each process then keeps its caches and the plant and the controller never wait for each
     other's core: less CPU per period and a shorter latency tail (docs/design.md, "The realtime
     budget")."""
-    problems = []
-    for name, cpu in plan.items():
-        p = procs.procs.get(name)
-        if p is None:
-            continue
-        try:
-            tids = [int(t) for t in os.listdir(f"/proc/{p.pid}/task")]
-        except OSError as exc:
-            problems.append(f"{name}: {exc}")
-            continue
-        for tid in tids:
-            try:
-                os.sched_setaffinity(tid, {cpu})
-            except OSError as exc:
-                problems.append(f"{name}: {exc}")
-                break
-    return problems
+    return _for_each_thread(procs, plan, lambda tid, cpu: os.sched_setaffinity(tid, {cpu}))
 
 
 def _check_alive(procs: ProcessSet, when: str, only: list[str] | None = None) -> None:
