@@ -98,8 +98,7 @@ def graph_budget(duration_s: float = 10.0, load: int = 0, floor_s: float = 5.0,
     cores = res.cpu_cores
     out.update({
         "connect_s": res.connect_s,
-        "cpu_cores": cores,
-        "cpu_ms_per_period": {k: v * 1.0 for k, v in cores.items()},
+        "cpu_cores": cores,             # = ms of CPU per 1 ms period
         "graph_cpu_cores": sum(cores.values()),
         "graph_cpu_cores_max_process": max(cores.values()) if cores else None,
         "floor_cpu_cores": floor["cpu_cores"],

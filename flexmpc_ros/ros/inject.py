@@ -384,6 +384,8 @@ class _Watcher:
 
 #: how long the injector waits for the empty participant of a restart (_Slot)
 SLOT_TIMEOUT_S = 3.0
+#: kill-plant: how long the injector waits for each survivor's status after the CPU window
+STATUS_AFTER_KILL_S = 5.0
 
 
 class _Slot:
@@ -612,6 +614,19 @@ class FaultInjector:
                     if n not in ("plant",) and p.poll() is None}
             ev.cpu_fraction = cpu_fractions(pids, self.cpu_window_s)
             ev.t_end_ns = time.time_ns()
+            # the statuses kept are ones published after the window (a node reports stale
+            # input once it had none for 0.5 s); after a kill -9 the survivors' middleware can
+            # hold their messages for a while (Fast DDS waits on the dead reader's
+            # shared-memory port), so they are waited for, and a long wait is noted
+            t_window = time.monotonic()
+            late = [n for n in pids if n != "recorder"
+                    and not watcher.wait_status(n, t_window, STATUS_AFTER_KILL_S)]
+            waited = time.monotonic() - t_window
+            if late:
+                ev.notes.append(f"no status of {', '.join(late)} within "
+                                f"{STATUS_AFTER_KILL_S:g} s after the CPU window")
+            elif waited > 1.0:
+                ev.notes.append(f"statuses arrived {waited:.2f} s after the CPU window")
             with watcher.lock:
                 ev.statuses = {n: st for _t, n, st in watcher.log}
             return ev
