@@ -222,15 +222,16 @@ class FakeController:
         self.codec = JointStateCodec(T.COMMAND_NAMES)
         self.meas = JointStateCodec(T.MEASUREMENT_NAMES)
         self.pub = graph.node.create_publisher(JointState, T.TORQUE_COMMAND,
-                                               qos(T.TORQUE_COMMAND, mode=mode))
+                                               qos(T.TORQUE_COMMAND))
         self.script = script
         self.k = 0
         self.applied: list[tuple[int, float, float]] = []
         self.status: dict = {}
         graph.node.create_subscription(JointState, T.MEASUREMENT, self.on_meas,
-                                       qos(T.MEASUREMENT, mode=mode), raw=True)
+                                       qos(T.MEASUREMENT, mode=mode, control_reader=True),
+                                       raw=True)
         graph.node.create_subscription(JointState, T.PLANT_STATE, self.on_state,
-                                       qos(T.PLANT_STATE, depth=10000, mode=mode), raw=True)
+                                       qos(T.PLANT_STATE, depth=10000), raw=True)
         from diagnostic_msgs.msg import DiagnosticArray
 
         graph.node.create_subscription(DiagnosticArray, T.DIAGNOSTICS, self.on_diag, 100)

@@ -107,7 +107,7 @@ def _faulted_run(d, faults, duration_s, rt_priority, ends_with, step_rad=STEP_RA
 
 
 @pytest.fixture(scope="module")
-def faulted(tmp_path_factory):
+def faulted(tmp_path_factory, realtime_host):
     """Realtime MPC run at normal scheduling (with SCHED_FIFO the restarted process, started at
     normal priority so that its start-up does not exhaust the kernel's realtime budget, took
     2.5-3.5 s instead of about 1.2 s to take over on this 2-core host): the controller and the
@@ -119,14 +119,14 @@ def faulted(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def stalled(tmp_path_factory):
+def stalled(tmp_path_factory, realtime_host):
     """Realtime MPC run with SCHED_FIFO (as ``flexmpc run``): the controller stopped 200 ms,
     then garbage commands beside the controller's for 0.4 s."""
     return _faulted_run(tmp_path_factory.mktemp("stall_live"), STOP, 3.0, 20, "plant finished")
 
 
 @pytest.fixture(scope="module")
-def bad_inputs(tmp_path_factory):
+def bad_inputs(tmp_path_factory, realtime_host):
     """Realtime MPC run (SCHED_FIFO): garbage measurements and references beside the real
     ones, a 0.2 s sensor dropout (NaN), 0.3 s of QPs stopped at one iteration, invalid
     parameter changes through the controller's parameter service, then valid ones (tighter
@@ -137,7 +137,7 @@ def bad_inputs(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def pid_inputs(tmp_path_factory):
+def pid_inputs(tmp_path_factory, realtime_host):
     """Realtime PID run (SCHED_FIFO): garbage measurements, then a 0.2 s sensor dropout."""
     return _faulted_run(tmp_path_factory.mktemp("pid_inputs"), PID_INPUTS, 3.0, 20,
                         "plant finished", controller="pid")
@@ -375,7 +375,7 @@ def _cli_blocks(out: str) -> dict[str, dict[str, str]]:
 
 
 @pytest.mark.timing_live
-def test_cli_inject_prints_the_figures(tmp_path):
+def test_cli_inject_prints_the_figures(tmp_path, realtime_host):
     """A two-fault study from the command line: the controller stopped 200 ms, then garbage
     commands."""
     cli = subprocess.run(
@@ -531,7 +531,7 @@ def test_pid_holds_on_garbage_and_nan_measurements(pid_inputs):
 
 
 @pytest.fixture(scope="module")
-def params_live(tmp_path_factory):
+def params_live(tmp_path_factory, realtime_host):
     """Realtime MPC run (SCHED_FIFO): only the invalid parameter changes (in CI)."""
     # 4 s: the eight service calls took about 1 s on a loaded host, and the controller must
     # still be running for 0.3 s after them (2.5 s once left no tick after the calls)

@@ -110,7 +110,7 @@ def test_lockstep_pid_and_mpc_100hz_equal_inprocess(tmp_path_factory):
         np.testing.assert_allclose(s["q_rad"], ref.q_rad, rtol=0, atol=TOL["series"])
 
 
-def test_realtime_mpc_keeps_deadlines(tmp_path_factory):
+def test_realtime_mpc_keeps_deadlines(tmp_path_factory, realtime_host):
     sc = Scenario(controller="mpc", duration_s=2.0)
     res, run = _run(tmp_path_factory, sc, mode="realtime", rt_priority=20)  # as flexmpc run
     m = run_metrics(run)

@@ -138,17 +138,19 @@ TOPIC_QOS: dict[str, dict] = {
 PER_PERIOD_TOPICS: tuple[str, ...] = (MEASUREMENT, PLANT_STATE, STATE_ESTIMATE, TORQUE_COMMAND)
 
 
-def default_qos(topic: str, mode: str = "lockstep") -> dict:
+def default_qos(topic: str, mode: str = "lockstep", control_reader: bool = False) -> dict:
     """A copy of the preset QoS of ``topic`` (reliable, volatile, keep last 10 if not listed).
 
-    In ``realtime`` the per-period topics are best effort, ROS 2's sensor-data practice: a
-    message that arrives late is no use to a 1 kHz loop, and a reliable writer costs about a
-    third more CPU per message here (acknowledgements, heartbeats). In ``lockstep`` they stay
+    Writers and the recorder are always reliable: nothing recorded may be lost, and a
+    best-effort recorder lost about half of a run's messages on a loaded host. A reader on the
+    control path (``control_reader``: the observer, controller, PID and plant taking their
+    inputs) is best effort in ``realtime``, ROS 2's sensor-data practice: a late message is no
+    use to a 1 kHz loop, and such a reader sends no acknowledgements. In ``lockstep`` it stays
     reliable: the plant waits for every command and the results must equal the in-process
-    simulation, so none may be lost.
+    simulation.
     """
     q = copy.deepcopy(TOPIC_QOS[topic]) if topic in TOPIC_QOS else qos_profile()
-    if mode == "realtime" and topic in PER_PERIOD_TOPICS:
+    if control_reader and mode == "realtime" and topic in PER_PERIOD_TOPICS:
         q["reliability"] = "best_effort"
     return q
 

@@ -119,15 +119,16 @@ MODES = ("lockstep", "realtime")
 PUBLISHER_DEPTH = 1000
 
 
-def pub_qos(topic: str, mode: str = "lockstep") -> QoSProfile:
+def pub_qos(topic: str) -> QoSProfile:
     """QoS of a node's publisher of a per-period topic: the table's, depth ``PUBLISHER_DEPTH``."""
-    return qos(topic, depth=PUBLISHER_DEPTH, mode=mode)
+    return qos(topic, depth=PUBLISHER_DEPTH)
 
 
-def qos(topic: str, depth: int | None = None, mode: str = "lockstep") -> QoSProfile:
-    """The QoS of a project topic in ``mode`` (design.md's table), optionally with another
-    depth."""
-    d = default_qos(topic, mode)
+def qos(topic: str, depth: int | None = None, mode: str = "lockstep",
+        control_reader: bool = False) -> QoSProfile:
+    """The QoS of a project topic (design.md's table), optionally with another depth; a reader
+    on the control path in ``mode`` (see :func:`~flexmpc_ros.recording.topics.default_qos`)."""
+    d = default_qos(topic, mode, control_reader)
     if depth is not None:
         d["depth"] = int(depth)
     return qos_from_dict(d)

@@ -559,7 +559,6 @@ def node_parameters(scenario, node: str, mode: str, bag: str | None = None,
     values: dict[str, Any] = {}
     if node == "recorder":
         values["path"] = str(bag)
-        values["mode"] = mode
         if run_metadata is not None:
             values["run_metadata"] = json.dumps(run_metadata, sort_keys=True, default=float)
     else:

@@ -141,15 +141,15 @@ class ObserverNode(FlexNode):
 
         qo = common.QOS_OVERRIDES()
         self.pub_est = self.create_publisher(
-            JointState, T.STATE_ESTIMATE, pub_qos(T.STATE_ESTIMATE, self.cfg.mode),
+            JointState, T.STATE_ESTIMATE, pub_qos(T.STATE_ESTIMATE),
             qos_overriding_options=qo)
         self.sub_meas = self.create_subscription(
             JointState, T.MEASUREMENT, self._on_measurement,
-            qos(T.MEASUREMENT, mode=self.cfg.mode), raw=True,
+            qos(T.MEASUREMENT, mode=self.cfg.mode, control_reader=True), raw=True,
             qos_overriding_options=qo)
         self.sub_cmd = None if local_commands else self.create_subscription(
             JointState, T.TORQUE_COMMAND, self.take_command,
-            qos(T.TORQUE_COMMAND, mode=self.cfg.mode), raw=True,
+            qos(T.TORQUE_COMMAND, mode=self.cfg.mode, control_reader=True), raw=True,
             qos_overriding_options=qo)
 
         self.commands: OrderedDict[int, float] = OrderedDict()

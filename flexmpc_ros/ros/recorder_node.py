@@ -57,11 +57,6 @@ class RecorderConfig:
     """Settings of :class:`RecorderNode`."""
 
     path: str = field(default="", metadata={"doc": "output MCAP file (required)", "unit": ""})
-    mode: str = field(
-        default="lockstep",
-        metadata={"doc": "lockstep or realtime: the QoS of the per-period topics (reliable in "
-                  "lockstep, best effort in realtime)", "unit": ""},
-    )
     topics: str = field(
         default="",
         metadata={"doc": "comma-separated topics to record (empty: all flexmpc topics)",
@@ -112,9 +107,6 @@ class RecorderConfig:
                     f"RecorderConfig.topics: unknown topic {t!r}; expected some of "
                     f"{sorted(TOPIC_TYPES)}"
                 )
-        if self.mode not in ("lockstep", "realtime"):
-            raise ValueError(f"RecorderConfig.mode must be lockstep or realtime, got "
-                             f"{self.mode!r}")
         if self.compression not in ("zstd", "lz4", "none"):
             raise ValueError(
                 f"RecorderConfig.compression must be zstd, lz4 or none, got {self.compression!r}"
@@ -161,7 +153,7 @@ class RecorderNode(FlexNode):
             if cfg.run_metadata:
                 self.bag.add_run_metadata(json.loads(cfg.run_metadata))
             for topic in cfg.topic_list:
-                self.bag.add_topic(topic, TOPIC_TYPES[topic], default_qos(topic, cfg.mode))
+                self.bag.add_topic(topic, TOPIC_TYPES[topic], default_qos(topic))
         except Exception:
             self.bag.close()
             raise
@@ -171,7 +163,7 @@ class RecorderNode(FlexNode):
             events = SubscriptionEventCallbacks(message_lost=self._on_lost)
             self._subs[topic] = self.create_subscription(
                 _msg_class(TOPIC_TYPES[topic]), topic, self._callback(topic),
-                qos(topic, depth=cfg.depth, mode=cfg.mode), raw=True, event_callbacks=events,
+                qos(topic, depth=cfg.depth), raw=True, event_callbacks=events,
             )
         self._flush_timer = self.create_timer(
             cfg.flush_period_s, self._on_flush_timer,
