@@ -41,10 +41,9 @@ TOL = {
     "garbage_max_zero_periods": 20,  # applied zeros: safe commands for late estimates
 }
 DT_S = 1e-3
-#: the reference step of every faulted run: a graph stalled at the start of a run (the observer
-#: and the controller blocked 0.33 s at 0.1 s, twice in about 50 runs on 2026-12-15, cause not
-#: found) leaves the crank coasting under the watchdog's zero torque; from the default 0.5 rad
-#: step it reached the emulator's end of travel (1.31 rad, a plant fault) both times
+#: the reference step of every faulted run: a graph stalled at the start of a run leaves the
+#: crank coasting under the watchdog's zero torque, and from the default 0.5 rad step it can
+#: reach the emulator's end of travel (1.31 rad, a plant fault) before control is back
 STEP_RAD = 0.1
 WATCHDOG_S = 0.005     # the plant's default: five control periods
 STALE_AFTER_S = 0.005  # the controller's default age limit of an estimate

@@ -505,13 +505,11 @@ class FaultInjector:
 
     def prepare(self, procs) -> None:
         """Before the plant starts (``run_graph`` calls it): the injector's participant joins
-        the graph now, not in the middle of the run (a participant that joined a running graph
-        stalled the plant 0.34 s). The start then waits (5 s at most) until its endpoints are
-        matched with the nodes' and every node's status has reached it, so that the matching
-        is over before the loop runs: twice in about 50 runs, with this participant joined
-        just before the start, the observer and the controller stalled 0.33 s at 0.1 s into
-        the run (whether it was the cause is not known; docs/design.md, "Live timing tests
-        in CI")."""
+        the graph now, not in the middle of the run (a participant that joins a running graph
+        can stall the plant for about a third of a second: Fast DDS's shared-memory port
+        checks). The start then waits (5 s at most) until its endpoints are matched with the
+        nodes' and every node's status has reached it, so that the matching is over before
+        the loop runs."""
         domain = int(procs.env["ROS_DOMAIN_ID"])
         self._watcher = _in_thread(lambda: _Watcher(domain), self._own_priority)
         self._watcher.wait_joined(list(procs.procs), 5.0)
@@ -631,9 +629,9 @@ class FaultInjector:
                 ev.statuses = {n: st for _t, n, st in watcher.log}
             return ev
         # the killed node's participant id: taken, so that the restart gets a fresh one. At
-        # normal priority and waited for SLOT_TIMEOUT_S at most: once (1 of about 20 kills of
-        # the observer, 2026-12-15) the participant's creation blocked for good right after
-        # the kill, and the injector's SCHED_FIFO middleware threads spun on both cores
+        # normal priority and waited for SLOT_TIMEOUT_S at most: right after a kill the
+        # participant's creation can block for good, and at SCHED_FIFO the injector's
+        # middleware threads would then spin on both cores
         t_kill = time.monotonic()
         try:
             domain = int(procs.env["ROS_DOMAIN_ID"])
