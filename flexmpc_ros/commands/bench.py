@@ -235,8 +235,8 @@ def _emit(args, out: dict, t_start: float) -> int:
     g = out.get("graph")
     if g:
         fl = g["floor"]
-        print(f"floor (bare relay, best effort): round trip median {fl['rtt_median_us']:.0f} us,"
-              f" p99 {fl['rtt_p99_us']:.0f} us; CPU per 1 ms period: "
+        print(f"floor (bare relay, best-effort readers): round trip median "
+              f"{fl['rtt_median_us']:.0f} us, p99 {fl['rtt_p99_us']:.0f} us; CPU per 1 ms period: "
               + ", ".join(f"{k} {v:.3f} ms" for k, v in fl["cpu_cores"].items()))
         print("graph CPU per 1 ms period: "
               + ", ".join(f"{k} {v:.3f} ms" for k, v in g["cpu_cores"].items())

@@ -12,9 +12,8 @@ relative 1e-12 over a 2 s run); only the order of the floating-point operations 
 What makes it fast, besides compilation:
 
 * the configuration-dependent matrices ``M, K, G1, G2`` are sums of ``5 x 3`` constant basis
-  matrices weighted by trigonometric functions of the link angles; the kernel keeps only the
-  entries that some element touches (about 60 % of the ``n_full^2``), each with its 15
-  weights;
+  matrices weighted by trigonometric functions of the link angles; the kernel sums, link by
+  link, only the entries that link's elements touch, each with its 5 weights;
 * ``[I_n 0; S^T]`` applied to the full-vector columns is written out (copy plus one row);
 * the two complex ``ndof x ndof`` factorizations are a small LU with partial pivoting on
   ``|re| + |im|`` (the pivot rule of LAPACK's ``zgetrf``).

@@ -35,6 +35,8 @@ def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth
 
     from .common import FlexNode, wall_ns
 
+    # the control path's QoS: reliable writers; readers as ``reliability`` says
+    pub_profile = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
     profile = QoSProfile(depth=depth, reliability={
         "reliable": ReliabilityPolicy.RELIABLE,
         "best_effort": ReliabilityPolicy.BEST_EFFORT}[reliability])
@@ -43,7 +45,7 @@ def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth
         def __init__(self):
             super().__init__("floor_ping")
             self.codec = JointStateCodec(_NAMES)
-            self.pub = self.create_publisher(JointState, PING, profile)
+            self.pub = self.create_publisher(JointState, PING, pub_profile)
             self.sub = self.create_subscription(JointState, PONG, self._on_pong, profile,
                                                 raw=True)
             self.rtt: list[int] = []
@@ -75,7 +77,7 @@ def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth
     class Pong(FlexNode):
         def __init__(self):
             super().__init__("floor_pong")
-            self.pub = self.create_publisher(JointState, PONG, profile)
+            self.pub = self.create_publisher(JointState, PONG, pub_profile)
             self.sub = self.create_subscription(JointState, PING, self.pub.publish, profile,
                                                 raw=True)
 
@@ -95,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
 def measure_floor(duration_s: float = 5.0, *, reliability: str = "reliable", depth: int = 10,
                   warmup_s: float = 1.0, python: str = sys.executable) -> dict:
     """Run the relay for ``duration_s`` (after ``warmup_s``); CPU per process and round trip.
+
+    The writers are reliable, as the graph's; ``reliability`` is the readers' (best effort:
+    the realtime control path's readers).
 
     Returns ``{"cpu_cores": {"ping": .., "pong": ..}, "rtt_median_us", "rtt_p99_us", "n",
     "reliability", "depth"}``.
