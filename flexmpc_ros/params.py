@@ -48,6 +48,10 @@ def validate_fields(obj) -> None:
             )
 
 
+#: The elastic coordinates that may be held at zero to define the ERLS (docs/model.md).
+ERLS_CHOICES = ("B_y", "B_x", "A_rotation")
+
+
 @dataclass(frozen=True)
 class PlantParams:
     """Physical and mesh parameters of the mechanism.
@@ -74,14 +78,15 @@ class PlantParams:
                             "", 2, 16)
     erls_zeroed: str = field(default="B_y", metadata={
         "doc": "elastic coordinate held at zero to define the ERLS: 'B_y' (Y translation of the "
-               "crank tip B: q is the crank's chord angle, the default) or 'A_rotation' (the "
-               "spec's choice: q is the hub angle); see docs/model.md", "unit": ""})
+               "crank tip B: q is the crank's chord angle, the default; the emulator switches "
+               "to 'B_x' where the crank is near vertical), 'B_x' or 'A_rotation' (the spec's "
+               "choice: q is the hub angle); see docs/model.md", "unit": ""})
 
     def __post_init__(self):
         validate_fields(self)
-        if self.erls_zeroed not in ("B_y", "A_rotation"):
+        if self.erls_zeroed not in ERLS_CHOICES:
             raise ValueError(
-                f"PlantParams.erls_zeroed must be 'B_y' or 'A_rotation', got {self.erls_zeroed!r}"
+                f"PlantParams.erls_zeroed must be one of {ERLS_CHOICES}, got {self.erls_zeroed!r}"
             )
         if self.n_el_follower % 2:
             raise ValueError(

@@ -49,11 +49,14 @@ def test_compiled_step_equals_numpy_over_2_s(kw):
     # the crank really moved: a run at rest would prove nothing
     assert np.ptp(XR[:, -1]) > 0.3
     # the outputs the kernel returns are the model's outputs of the state it returns
+    # ([q_encoder, u10_local, u9_local, u10_erls, u10_chord])
     Y = np.array([model.outputs(x) for x in XC])
+    L = np.array([model.midspan_local(x)[::-1] for x in XC])
+    expected = np.column_stack([Y[:, 0], L, Y[:, 1:]])
     np.testing.assert_allclose(YC[:, 0], Y[:, 0], rtol=0, atol=1e-14)
-    np.testing.assert_allclose(YC[:, 1], Y[:, 1], rtol=0, atol=1e-12 * np.max(np.abs(Y[:, 1])))
-    U9 = np.array([model.midspan_local(x)[0] for x in XC])
-    np.testing.assert_allclose(YC[:, 2], U9, rtol=0, atol=1e-12 * np.max(np.abs(U9)))
+    for j in range(1, 5):
+        np.testing.assert_allclose(YC[:, j], expected[:, j], rtol=0,
+                                   atol=1e-12 * np.max(np.abs(expected[:, j])))
 
 
 @pytest.mark.parametrize("params", [PlantParams(n_el_crank=2, n_el_coupler=2, n_el_follower=4),
@@ -74,7 +77,8 @@ def test_plant_emulator_uses_the_compiled_step_by_default():
     assert plant.integrator.last_outputs is not None
     u9, u10 = plant.midspan_local()
     assert (u9, u10) == pytest.approx(plant.model.midspan_local(plant.x), rel=1e-12, abs=1e-18)
-    assert u10 == plant.true_outputs()[1]
+    assert u10 == plant.integrator.last_outputs[1]
+    assert plant.true_outputs()[1] == plant.integrator.last_outputs[3]      # u10_erls
     assert kernel.warm_up() >= 0.0            # compiled once, when the emulator was built
 
 

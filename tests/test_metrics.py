@@ -189,12 +189,12 @@ def test_nan_deflection_counts_as_not_settled():
         dict(t_step_s=0.4),
         dict(t_step_s=-0.1),
         dict(q_ref_rad=math.inf),
-        dict(u10_local_m=np.zeros((5, 1))),
+        dict(u10_m=np.zeros((5, 1))),
     ],
 )
 def test_bad_input_raises(bad):
     args = dict(
-        t_s=np.linspace(0, 0.4, 5), q_rad=np.zeros(5), u10_local_m=np.zeros(5),
+        t_s=np.linspace(0, 0.4, 5), q_rad=np.zeros(5), u10_m=np.zeros(5),
         tau_nm=np.zeros(5), q_ref_rad=1.0, t_step_s=0.0,
     )
     args.update(bad)

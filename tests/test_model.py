@@ -9,6 +9,7 @@ import scipy.linalg
 from scipy.integrate import solve_ivp
 from textbook import textbook_mass, textbook_stiffness
 
+from flexmpc_ros.model.charts import chart_map
 from flexmpc_ros.model.erls import ErlsModel
 from flexmpc_ros.model.kinematics import link_angles
 from flexmpc_ros.model.linear import LinearSystem
@@ -229,7 +230,7 @@ def _zoh_response(sys: LinearSystem, taus, dt_s):
 def _io_case(mesh, q0, zeroed):
     p = params_for(mesh, zeroed, alpha=0.0, beta=0.0)
     taus = np.r_[0.02 * np.ones(3), np.zeros(200)]
-    y_erls = _zoh_response(ErlsModel(p).linearize(q0), taus, 1e-3)
+    y_erls = _zoh_response(ErlsModel(p).linearize(q0, "u10_local"), taus, 1e-3)
     y_conv = _zoh_response(ConventionalFE(p, q0).hub_torque_system(zeroed, q0), taus, 1e-3)
     for j in range(2):
         err = np.max(np.abs(y_erls[:, j] - y_conv[:, j])) / np.max(np.abs(y_conv[:, j]))
@@ -247,6 +248,51 @@ def test_hub_torque_response_equals_conventional_fe_hub_angle_erls(mesh, q0):
 @pytest.mark.parametrize("mesh,q0", IO_CASES)
 def test_hub_torque_response_equals_conventional_fe_chord_angle_erls(mesh, q0):
     _io_case(mesh, q0, "B_y")
+
+
+@pytest.mark.parametrize("vibration", ["u10_erls", "u10_chord"])
+@pytest.mark.parametrize("mesh,q0", IO_CASES)
+def test_vibration_outputs_do_not_depend_on_the_zeroed_coordinate(mesh, q0, vibration):
+    """u10_erls and u10_chord are defined by the physical motion: the linear responses of the
+    two ERLS choices agree, while their u10_local (the model's own coordinate) differ."""
+    taus = np.r_[0.02 * np.ones(3), np.zeros(200)]
+    ys = {z: _zoh_response(ErlsModel(params_for(mesh, z, alpha=0.0, beta=0.0))
+                           .linearize(q0, vibration), taus, 1e-3)[:, 1]
+          for z in ("A_rotation", "B_y")}
+    err = np.max(np.abs(ys["B_y"] - ys["A_rotation"])) / np.max(np.abs(ys["A_rotation"]))
+    assert err < TOL["io_rel"], f"{vibration}: relative difference {err:.3g}"
+    loc = {z: _zoh_response(ErlsModel(params_for(mesh, z, alpha=0.0, beta=0.0))
+                            .linearize(q0, "u10_local"), taus, 1e-3)[:, 1]
+           for z in ("A_rotation", "B_y")}
+    assert np.max(np.abs(loc["B_y"] - loc["A_rotation"])) > 0.5 * np.max(np.abs(loc["B_y"]))
+
+
+@pytest.mark.parametrize("src,dst", [("A_rotation", "B_y"), ("B_y", "B_x"), ("B_x", "A_rotation")])
+def test_vibration_outputs_of_the_nonlinear_model_agree_across_charts(src, dst):
+    """The same deformed, moving mechanism written in two ERLS charts (charts.chart_map) has
+    the same encoder angle, u10_erls and u10_chord, and its energy to first order in the
+    elastic rotations; the hub-angle chart's u10_local is its u10_erls. Mapping there and back
+    returns the state."""
+    ms, md = (ErlsModel(PlantParams(erls_zeroed=z)) for z in (src, dst))
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q = rng.uniform(0.3, 1.2)
+        xs = np.zeros(ms.nstates)
+        xs[-1] = q
+        xs[ms.ndof:-1] = 1e-3 * rng.standard_normal(ms.n_elastic)
+        xs[:ms.ndof] = 1e-1 * rng.standard_normal(ms.ndof)
+        xd = chart_map(ms, md, xs)
+        np.testing.assert_allclose(md.outputs(xd), ms.outputs(xs), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(chart_map(md, ms, xd), xs, rtol=0, atol=1e-12)
+        e_s = ms.kinetic_energy(xs) + ms.elastic_energy(xs)
+        e_d = md.kinetic_energy(xd) + md.elastic_energy(xd)
+        # each chart's mass matrix uses its own rigid link angles, so the energies agree to
+        # the order of the angle between the charts' rigid cranks
+        assert abs(e_d - e_s) <= 2.0 * abs(xd[-1] - xs[-1]) * e_s
+    ma = ErlsModel(PlantParams(erls_zeroed="A_rotation"))
+    xa = np.zeros(ma.nstates)
+    xa[ma.ndof:-1] = 1e-3 * rng.standard_normal(ma.n_elastic)
+    assert ma.outputs(xa)[1] == pytest.approx(ma.u_local(xa, "u10"), abs=1e-15)
 
 
 # ---------------------------------------------------------------- spec reference figures
@@ -307,7 +353,7 @@ def test_linearization_is_the_jacobian_of_f_at_rest(zeroed):
     assert np.max(np.abs(Bfd - lin.B[:, 0])) <= TOL["jacobian_rel"] * np.max(np.abs(lin.B))
     # the rigid mode is a double integrator: nothing depends on q at rest
     assert np.max(np.abs(lin.A[:, model.nstates - 1])) == 0.0
-    assert lin.output_names == ("q", "u10_local") and lin.state_names == model.state_names
+    assert lin.output_names == ("q", "u10_erls") and lin.state_names == model.state_names
 
 
 # ---------------------------------------------------------------- rigid limit

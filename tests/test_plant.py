@@ -177,7 +177,7 @@ def test_no_noise_by_default():
     y = plant.measure()
     y[0] = 99.0                     # a copy: the plant's measurement is unchanged
     assert plant.measure()[0] != 99.0
-    assert y.shape == (2,)
+    assert y.shape == (3,)
 
 
 # ---------------------------------------------------------------- validation
@@ -195,7 +195,7 @@ def test_invalid_dt_raises(dt):
     ("E", -1.0), ("E", float("nan")), ("J", 0.0), ("J", float("inf")), ("A", -1e-6),
     ("m", 0.0), ("L1", -0.3), ("L4", 100.0), ("alpha", -0.1), ("beta", float("nan")),
     ("J_m", -1e-3), ("n_el_crank", 0), ("n_el_crank", 1.5), ("n_el_follower", 3),
-    ("n_el_coupler", 100), ("erls_zeroed", "B_x"),
+    ("n_el_coupler", 100), ("erls_zeroed", "B_z"),
 ])
 def test_invalid_plant_params_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
@@ -249,18 +249,23 @@ def test_reset_rejects_bad_states():
     bad[3] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         plant.reset(bad)
-    for q in (math.pi / 2, 3.0):          # chord-angle singularity; not assemblable
-        with pytest.raises(ValueError):
-            plant.reset(q0_rad=q)
+    with pytest.raises(ValueError):       # not assemblable
+        plant.reset(q0_rad=3.0)
     with pytest.raises(ValueError):
         PlantEmulator(q0_rad=3.0)
+    with pytest.raises(ValueError):       # the chord-angle chart alone is singular there
+        PlantEmulator(q0_rad=math.pi / 2, switch_charts=False)
+    plant.reset(q0_rad=math.pi / 2)       # with both crank-tip charts it starts in B_x
+    assert plant.chart == "B_x" and plant.true_outputs()[0] == pytest.approx(math.pi / 2)
 
 
 # ---------------------------------------------------------------- faults
-@pytest.mark.parametrize("zeroed,fault_by_s", [("B_y", 0.2), ("A_rotation", 0.3)])
-def test_driven_into_the_end_of_travel_raises_plant_fault(zeroed, fault_by_s):
-    # B_y stops where the crank turns vertical (~75 deg), A_rotation at the fold (163 deg)
-    plant = PlantEmulator(PlantParams(erls_zeroed=zeroed))
+@pytest.mark.parametrize("zeroed,switch,fault_by_s",
+                         [("B_y", False, 0.2), ("B_y", True, 0.4), ("A_rotation", False, 0.3)])
+def test_driven_into_the_end_of_travel_raises_plant_fault(zeroed, switch, fault_by_s):
+    # B_y alone stops where the crank turns vertical (~75 deg); with the B_x chart beside it,
+    # and A_rotation, at the fold (163 deg)
+    plant = PlantEmulator(PlantParams(erls_zeroed=zeroed), switch_charts=switch)
     with pytest.raises(PlantFault, match="valid range"):
         for _ in range(int(fault_by_s / DT_S)):
             x_before, t_before = plant.x.copy(), plant.t_s

@@ -236,7 +236,7 @@ class MpcConfig:
                  1, 500)
     w_q: float = _f(1.0, "weight on the squared crank tracking error (r - q)^2", "1/rad^2",
                     0.0, 1e15)
-    w_u10: float = _f(1.0e3, "weight on the squared mid-span deflection u10_local^2", "1/m^2",
+    w_u10: float = _f(1.0e3, "weight on the squared mid-span deflection u10^2", "1/m^2",
                       0.0, 1e20)
     w_dtau: float = _f(0.25, "weight on the squared torque move dtau^2 (> 0: keeps the "
                        "Hessian positive definite)", "1/(N m)^2", 0.0, 1e15, lo_open=True)
@@ -250,7 +250,7 @@ class MpcConfig:
                           "(-inf: none)", "rad")
     q_max_rad: float = _f(math.inf, "soft upper limit on the predicted crank angle (inf: none)",
                           "rad")
-    u10_max_m: float = _f(math.inf, "soft limit |u10_local| <= u10_max on the predicted "
+    u10_max_m: float = _f(math.inf, "soft limit |u10| <= u10_max on the predicted "
                           "deflection (inf: none)", "m", 0.0, math.inf, lo_open=True)
     soft_q_l1: float = _f(1.0e2, "exact (l1) penalty on the q-limit slack; must exceed the "
                           "limit's multiplier (about 2 (w_q hp + terminal_scale Pf_qq) "
@@ -300,7 +300,8 @@ class MpcConfig:
                              "(0: every state whose name does not start with 'd_', i.e. all but "
                              "the observer's disturbance states)", "", 0, 10**6)
     q_output: str = _f("q", "name of the crank-angle output of the prediction model")
-    u10_output: str = _f("u10_local", "name of the mid-span deflection output")
+    u10_output: str = _f("u10_erls", "name of the mid-span deflection output of the model "
+                         "(u10_erls, the paper's, or u10_chord)")
 
     def __post_init__(self):
         _validate(self)

@@ -1,4 +1,4 @@
-r"""Steady-state Kalman observer on the measurements ``[q, u10_local]`` (paper, Section 4.2).
+r"""Steady-state Kalman observer on the measurements ``[q, u10]`` (paper, Section 4.2).
 
 The paper estimates the full state of the linearized plant, together with the state of a
 measurement-noise/disturbance model, with a "standard Kalman asymptotic estimator" in the
@@ -54,10 +54,12 @@ from flexmpc_ros.model.linear import LinearSystem
 DISTURBANCE_MODELS = ("none", "output", "input")
 
 # Output names of the plant (docs/design.md) and the config field holding each one's noise.
-_MEAS_NOISE_FIELD = {"q": "q_noise_std_rad", "u10_local": "u10_noise_std_m"}
+# Every mid-span deflection output (u10_erls, u10_chord, u10_local) shares the u10 settings.
+_U10_OUTPUTS = ("u10_erls", "u10_chord", "u10_local")
+_MEAS_NOISE_FIELD = {"q": "q_noise_std_rad", **{k: "u10_noise_std_m" for k in _U10_OUTPUTS}}
 _OUTPUT_DIST_FIELD = {
     "q": "output_disturbance_std_q_rad",
-    "u10_local": "output_disturbance_std_u10_m",
+    **{k: "output_disturbance_std_u10_m" for k in _U10_OUTPUTS},
 }
 
 
@@ -141,7 +143,7 @@ class ObserverConfig:
     u10_noise_std_m: float = field(
         default=1e-6,
         metadata={
-            "doc": "measurement noise of the follower mid-span deflection u10_local",
+            "doc": "measurement noise of the follower mid-span deflection u10",
             "unit": "m",
             "min": 1e-15,
         },

@@ -48,6 +48,9 @@ LINK_NAMES = ("crank", "coupler", "follower")
 _FIXED = -1
 #: With ``erls_zeroed='B_y'``: smallest admissible |cos q| (the crank within ~75 deg of +-X).
 COS_BY_MIN = 0.26
+#: The two vibration outputs of the follower mid-span (spec Section 3a): ``u10_erls`` (the
+#: paper's quantity, the controllers' default) and ``u10_chord`` (what a sensor on the link sees).
+VIBRATION_OUTPUTS = ("u10_erls", "u10_chord")
 
 
 @dataclass(frozen=True)
@@ -101,9 +104,13 @@ class Mesh:
         labels.append("crank rotation at A (hub)")
         names = [f"u{i + 1}" for i in range(nxt)] + ["uA"]
         # the zeroed coordinate goes last in the full vector; the others keep their order
-        zeroed = {"A_rotation": rot_a, "B_y": 1}[p.erls_zeroed]
+        zeroed = {"A_rotation": rot_a, "B_y": 1, "B_x": 0}[p.erls_zeroed]
         order = [i for i in range(nxt + 1) if i != zeroed] + [zeroed]
         where = {canon: full for full, canon in enumerate(order)}
+        #: every coordinate's name in the mesh's own order (the same for every ERLS choice)
+        self.canonical_names = tuple(names)
+        #: ``canonical_order[k]``: the canonical index of full-vector entry ``k``
+        self.canonical_order = np.array(order)
         self.n_elastic = nxt
         self.n_full = nxt + 1
         self.zeroed_name = names[zeroed]
@@ -232,6 +239,7 @@ class ErlsModel:
         self._rot_rows = np.array(sorted(mesh.rotations))
         self._rot_link = np.array([mesh.rotations[r] for r in self._rot_rows])
         self._zero_by = p.erls_zeroed == "B_y"
+        self._zero_bx = p.erls_zeroed == "B_x"
         #: the crank swings within |q| < this (link_angles itself is 2 pi-periodic)
         self._q_dead = dead_point_angle(p.L1, p.L2, p.L3, p.L4)
         #: generalized force of a unit motor torque on z = [u, q]: the torque acts on the hub
@@ -263,6 +271,11 @@ class ErlsModel:
             raise DeadPointError(
                 f"q = {q:.6f} rad is beyond the crank's travel (|q| < {self._q_dead:.6f} rad, "
                 f"the dead point)"
+            )
+        if self._zero_bx and math.isfinite(q) and abs(math.sin(q)) < COS_BY_MIN:
+            raise DeadPointError(
+                f"q = {q:.6f} rad: with erls_zeroed='B_x' the ERLS coordinate is singular where "
+                f"the crank is horizontal (|sin q| = {abs(math.sin(q)):.3f} < {COS_BY_MIN})"
             )
         if self._zero_by and math.isfinite(q) and abs(math.cos(q)) < COS_BY_MIN:
             raise DeadPointError(
@@ -444,9 +457,36 @@ class ErlsModel:
             q = q + x[self.ndof + self.i_uA]
         return float(q)
 
+    def vibration_outputs(self, x: np.ndarray) -> tuple[float, float]:
+        """``(u10_erls, u10_chord)`` of the deformed mechanism at ``x`` [m] (spec Section 3a).
+
+        Both are defined from the physical configuration, so they do not depend on the
+        coordinate this model holds at zero: the absolute position of a node is its place in
+        this model's rigid linkage at ``q`` plus its elastic translation.
+
+        * ``u10_erls``: the rigid linkage whose crank angle is the hub angle ``q_h`` (the
+          encoder's), its follower angle ``th3(q_h)`` and mid-span point ``M_e``; the transverse
+          component, in the frame of ``th3(q_h)``, of ``M - M_e``.
+        * ``u10_chord``: the signed distance of ``M`` from the line through the follower's
+          deformed ends ``D`` and ``C``, positive to the left of ``D -> C``.
+        """
+        _, _, u, q = self.split(x)
+        L3 = self._lengths[2]
+        th3 = self.angles(q).th[FOLLOWER]
+        c3, s3 = math.cos(th3), math.sin(th3)
+        i = self.mesh.index
+        # positions relative to the follower pivot D
+        cx, cy = L3 * c3 + u[i["u5"]], L3 * s3 + u[i["u6"]]
+        mx, my = 0.5 * L3 * c3 + u[i["u9"]], 0.5 * L3 * s3 + u[i["u10"]]
+        chord = (cx * my - cy * mx) / math.hypot(cx, cy)
+        th3_h = link_angles(self.hub_angle(x), *self._lengths).th[FOLLOWER]
+        ch, sh = math.cos(th3_h), math.sin(th3_h)
+        erls = -sh * (mx - 0.5 * L3 * ch) + ch * (my - 0.5 * L3 * sh)
+        return erls, chord
+
     def outputs(self, x: np.ndarray) -> np.ndarray:
-        """Measured outputs ``[q_encoder, u10_local]``, shape ``(2,)``."""
-        return np.array([self.hub_angle(x), self.u_local(x, "u10")])
+        """Measured outputs ``[q_encoder, u10_erls, u10_chord]``, shape ``(3,)``."""
+        return np.array([self.hub_angle(x), *self.vibration_outputs(x)])
 
     def kinetic_energy(self, x: np.ndarray, cfg: Configuration | None = None) -> float:
         r"""Kinetic energy :math:`\tfrac12 v^T M v + \tfrac12 J_m \dot q^2`, ``v = S q' + u_f'``."""
@@ -488,25 +528,52 @@ class ErlsModel:
         Kbar[:n, :n] = K[:n, :n]
         return Mbar, Dbar, Kbar
 
-    def output_matrix(self, q0: float) -> np.ndarray:
-        """``C`` of the outputs ``[q, u10_local]`` at rest at ``q0``, shape ``(2, nstates)``."""
-        th3 = self.angles(q0).th[FOLLOWER]
-        C = np.zeros((2, self.nstates))
+    def output_matrix(self, q0: float, names=("q",) + VIBRATION_OUTPUTS) -> np.ndarray:
+        """``C`` of the named outputs at rest at ``q0``, shape ``(len(names), nstates)``.
+
+        At rest every velocity term and every product of displacements vanishes, leaving, with
+        ``n3 = (-sin th3, cos th3)`` at ``q0``:
+
+        * ``q`` (encoder): ``q + uA``;
+        * ``u10_erls``: ``n3 . u_M - (L3 / 2) th3' uA`` (the hub-angle ERLS's mid-span point
+          moves by ``(L3 / 2) th3' e_perp(th3)`` per radian of ``uA``);
+        * ``u10_chord``: ``n3 . (u_M - u_C / 2)`` (M at the middle of D-C);
+        * ``u10_local``: ``n3 . u_M`` (this model's own coordinates).
+        """
+        ang = self.angles(q0)
+        th3 = ang.th[FOLLOWER]
+        n3 = (-math.sin(th3), math.cos(th3))
         off = self.ndof
-        C[0, off + self.i_q] = 1.0
-        if self.i_uA is not None:
-            C[0, off + self.i_uA] = 1.0
-        C[1, off + self.i_u9] = -math.sin(th3)
-        C[1, off + self.i_u10] = math.cos(th3)
+        i = self.mesh.index
+        C = np.zeros((len(names), self.nstates))
+        for row, name in enumerate(names):
+            if name == "q":
+                C[row, off + self.i_q] = 1.0
+                if self.i_uA is not None:
+                    C[row, off + self.i_uA] = 1.0
+                continue
+            if name not in VIBRATION_OUTPUTS + ("u10_local",):
+                raise ValueError(f"unknown output {name!r}; outputs are "
+                                 f"{('q',) + VIBRATION_OUTPUTS + ('u10_local',)}")
+            C[row, off + self.i_u9] = n3[0]
+            C[row, off + self.i_u10] = n3[1]
+            if name == "u10_erls" and self.i_uA is not None:
+                C[row, off + self.i_uA] = -0.5 * self._lengths[2] * ang.dth[FOLLOWER]
+            elif name == "u10_chord":
+                C[row, off + i["u5"]] = -0.5 * n3[0]
+                C[row, off + i["u6"]] = -0.5 * n3[1]
         return C
 
-    def linearize(self, q0: float = 0.0) -> LinearSystem:
+    def linearize(self, q0: float = 0.0, vibration: str = "u10_erls") -> LinearSystem:
         """Continuous linear model about rest at ``q0`` (paper eq. 13-14).
 
-        Outputs ``[q, u10_local]`` (q: the encoder angle).
+        Outputs ``[q, vibration]`` (q: the encoder angle; ``vibration`` one of
+        :data:`VIBRATION_OUTPUTS` or ``"u10_local"``).
 
         ``x' = F_lin x + G_lin tau``, ``y = H_lin x``.
         """
+        names = ("q", vibration)
+        C = self.output_matrix(q0, names)
         Mbar, Dbar, Kbar = self.rest_matrices(q0)
         nd = self.ndof
         Minv = np.linalg.inv(Mbar)
@@ -517,8 +584,7 @@ class ErlsModel:
         B = np.zeros((2 * nd, 1))
         B[:nd, 0] = Minv @ self.input_vector
         return LinearSystem(
-            A, B, self.output_matrix(q0), np.zeros((2, 1)), None,
-            self.state_names, ("tau",), ("q", "u10_local"),
+            A, B, C, np.zeros((2, 1)), None, self.state_names, ("tau",), names,
         )
 
     def reflected_inertia(self, q0: float = 0.0) -> float:

@@ -85,12 +85,13 @@ class FrozenTangentIntegrator:
 
     Attributes
     ----------
-    last_outputs : ndarray, shape ``(3,)`` or None
-        ``[q_encoder, u10_local, u9_local]`` at the state the last compiled step returned
+    last_outputs : ndarray, shape ``(5,)`` or None
+        ``[q_encoder, u10_local, u9_local, u10_erls, u10_chord]`` at the state the last
+        compiled step returned
         (None after a numpy step): the kernel has them at no extra cost.
     """
 
-    def __init__(self, model: ErlsModel, n_frozen: int = 1, n_sub: int = 2,
+    def __init__(self, model: ErlsModel, n_frozen: int = 1, n_sub: int = 4,
                  propagator: str = "pade34", corrector: bool = True, backend: str = "compiled"):
         if int(n_frozen) < 1 or int(n_sub) < 1:
             raise ValueError(f"n_frozen and n_sub must be >= 1, got {n_frozen}, {n_sub}")
@@ -124,6 +125,14 @@ class FrozenTangentIntegrator:
         instantaneous one, which at a torque jump is dominated by kHz local modes.
         """
         self._acc = np.zeros(self.model.ndof)
+
+    def set_history(self, acc: np.ndarray) -> None:
+        """Set the previous interval's mean acceleration (after the state was rewritten in
+        another chart, :mod:`flexmpc_ros.model.charts`)."""
+        acc = np.asarray(acc, dtype=float)
+        if acc.shape != (self.model.ndof,) or not np.all(np.isfinite(acc)):
+            raise ValueError(f"acc must be {self.model.ndof} finite numbers")
+        self._acc = acc.copy()
 
     def step(self, x: np.ndarray, tau: float, dt_s: float) -> np.ndarray:
         """Advance ``x`` by ``dt_s`` with the torque ``tau`` held; returns the new state."""

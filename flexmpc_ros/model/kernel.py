@@ -3,8 +3,9 @@ r"""Compiled step of the plant emulator (numba).
 :class:`CompiledStep` runs one call of :meth:`FrozenTangentIntegrator.step
 <flexmpc_ros.model.integrator.FrozenTangentIntegrator.step>` (predictor, frozen ERLS
 coefficients at the mid-interval point, corrector, Pade (3, 4) sub-steps) as one compiled
-function, and also returns the plant's outputs ``[q_encoder, u10_local]`` (and ``u9_local``)
-at the new state. It
+function, and also returns the plant's outputs at the new state: the encoder angle, the
+mid-span displacements in the model's own coordinates (``u10_local``, ``u9_local``) and the two
+vibration outputs ``u10_erls`` and ``u10_chord``. It
 computes the same equations as the numpy path of :mod:`flexmpc_ros.model.integrator` and
 :mod:`flexmpc_ros.model.erls`, which stays the reference (the tests hold the two equal to a
 relative 1e-12 over a 2 s run); only the order of the floating-point operations differs.
@@ -36,6 +37,8 @@ from flexmpc_ros.model import kinematics
 
 #: statuses returned by the kernel (anything but OK: repeat the step on the numpy path)
 OK, OUT_OF_RANGE, NOT_FINITE, SINGULAR = 0, 1, 2, 3
+#: the ERLS choice, for the range check of each (hub rotation zeroed: none but the dead point)
+CHART_A, CHART_BY, CHART_BX = 0, 1, 2
 
 #: floating-point licences: fused multiply-add, reassociation and reciprocals, but not the
 #: assumption that no NaN or infinity occurs (the kernel tests for them)
@@ -45,13 +48,15 @@ _loop_closure = numba.njit(cache=True, nogil=True)(kinematics.loop_closure)
 
 
 @numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
-def _angles(q, lengths, q_dead, zero_by, cos_by_min, ang):
+def _angles(q, lengths, q_dead, chart, cos_by_min, ang):
     """Link angles at ``q`` into ``ang`` = [th(3), dth(3), ddth(3)]; returns a status."""
     if not math.isfinite(q):
         return OUT_OF_RANGE
     if abs(q) >= q_dead:
         return OUT_OF_RANGE
-    if zero_by and abs(math.cos(q)) < cos_by_min:
+    if chart == CHART_BY and abs(math.cos(q)) < cos_by_min:
+        return OUT_OF_RANGE
+    if chart == CHART_BX and abs(math.sin(q)) < cos_by_min:
         return OUT_OF_RANGE
     st, th2, th3, dth2, dth3, ddth2, ddth3, _ = _loop_closure(
         q, lengths[0], lengths[1], lengths[2], lengths[3])
@@ -227,7 +232,7 @@ def _lu_solve(A, piv, b):
 
 @numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
 def _frozen_pass(x, x_m, ddq_m, tau, H, n_sub, n, alpha, beta, J_m, eq, poles, residues,
-                 lengths, q_dead, zero_by, cos_by_min, link_off, ent_i, ent_j, coef, nodes_i,
+                 lengths, q_dead, chart, cos_by_min, link_off, ent_i, ent_j, coef, nodes_i,
                  nodes_s, rot_rows, rot_link, x1, x_half, mats, vec, cols, lus, pivs, cvec):
     """One frozen-coefficient interval: end state into ``x1``, mid state into ``x_half``.
 
@@ -235,7 +240,7 @@ def _frozen_pass(x, x_m, ddq_m, tau, H, n_sub, n, alpha, beta, J_m, eq, poles, r
     """
     nd = n + 1
     ang = vec[15, :9]
-    st = _angles(x_m[-1], lengths, q_dead, zero_by, cos_by_min, ang)
+    st = _angles(x_m[-1], lengths, q_dead, chart, cos_by_min, ang)
     if st != OK:
         return st
     M, K, G1, G2, Mb, Db, Kb = mats[0], mats[1], mats[2], mats[3], mats[4], mats[5], mats[6]
@@ -301,10 +306,10 @@ def _frozen_pass(x, x_m, ddq_m, tau, H, n_sub, n, alpha, beta, J_m, eq, poles, r
 @numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
 def _unpack(fc, ic):
     """Views of the constants packed by :class:`CompiledStep` into ``fc`` and ``ic``."""
-    n, zero_by, i_ua, i_u9, i_u10, n_nodes, n_rot, n_ent = (
-        ic[0], ic[1] != 0, ic[2], ic[3], ic[4], ic[5], ic[6], ic[7])
+    n, chart, i_ua, i_u9, i_u10, n_nodes, n_rot, n_ent, i_u5, i_u6 = (
+        ic[0], ic[1], ic[2], ic[3], ic[4], ic[5], ic[6], ic[7], ic[8], ic[9])
     nd = n + 1
-    o = 8
+    o = 10
     link_off = ic[o:o + 4]
     o += 4
     ent_i = ic[o:o + n_ent]
@@ -329,19 +334,20 @@ def _unpack(fc, ic):
     nodes_s = fc[o:o + n_nodes]
     o += n_nodes
     coef = fc[o:o + 20 * n_ent].reshape((4, 5, n_ent))
-    return (n, zero_by, i_ua, i_u9, i_u10, link_off, ent_i, ent_j, nodes_i, rot_rows, rot_link,
-            alpha, beta, J_m, q_dead, cos_by_min, lengths, poles, residues, eq, nodes_s, coef)
+    return (n, chart, i_ua, i_u9, i_u10, i_u5, i_u6, link_off, ent_i, ent_j, nodes_i,
+            rot_rows, rot_link, alpha, beta, J_m, q_dead, cos_by_min, lengths, poles, residues,
+            eq, nodes_s, coef)
 
 
 @numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
 def _f(x, tau, fc, ic, out):
     """``x' = f(x, tau)`` of the ERLS equations into ``out`` (as ErlsModel.f); a status."""
-    (n, zero_by, _i_ua, _i_u9, _i_u10, link_off, ent_i, ent_j, nodes_i, rot_rows, rot_link,
-     alpha, beta, J_m, q_dead, cos_by_min, lengths, _poles, _residues, eq, nodes_s,
+    (n, chart, _i_ua, _i_u9, _i_u10, _i_u5, _i_u6, link_off, ent_i, ent_j, nodes_i, rot_rows,
+     rot_link, alpha, beta, J_m, q_dead, cos_by_min, lengths, _poles, _residues, eq, nodes_s,
      coef) = _unpack(fc, ic)
     nd = n + 1
     ang = np.empty(9)
-    st = _angles(x[2 * nd - 1], lengths, q_dead, zero_by, cos_by_min, ang)
+    st = _angles(x[2 * nd - 1], lengths, q_dead, chart, cos_by_min, ang)
     if st != OK:
         return st
     M = np.zeros((nd, nd))
@@ -386,12 +392,12 @@ def _f(x, tau, fc, ic, out):
 def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
     """One emulator step on the packed arrays of :class:`CompiledStep` (a status).
 
-    ``io`` is ``[x (2 ndof) | acc (ndof) | y (3)]``: the state and the previous interval's
+    ``io`` is ``[x (2 ndof) | acc (ndof) | y (5)]``: the state and the previous interval's
     mean acceleration in; the new state, acceleration and outputs ``[q_encoder, u10_local,
-    u9_local]`` out (only on ``OK``).
+    u9_local, u10_erls, u10_chord]`` out (only on ``OK``).
     """
-    (n, zero_by, i_ua, i_u9, i_u10, link_off, ent_i, ent_j, nodes_i, rot_rows, rot_link,
-     alpha, beta, J_m, q_dead, cos_by_min, lengths, poles, residues, eq, nodes_s,
+    (n, chart, i_ua, i_u9, i_u10, i_u5, i_u6, link_off, ent_i, ent_j, nodes_i, rot_rows,
+     rot_link, alpha, beta, J_m, q_dead, cos_by_min, lengths, poles, residues, eq, nodes_s,
      coef) = _unpack(fc, ic)
     nd = n + 1
 
@@ -418,7 +424,7 @@ def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
             x_m[nd + i] = xc[nd + i] + 0.5 * H * xc[i]
         for _p in range(1 + corrector):
             st = _frozen_pass(xc, x_m, a[nd - 1], tau, H, n_eff, n, alpha, beta, J_m, eq,
-                              poles, residues, lengths, q_dead, zero_by, cos_by_min, link_off,
+                              poles, residues, lengths, q_dead, chart, cos_by_min, link_off,
                               ent_i, ent_j, coef, nodes_i, nodes_s, rot_rows, rot_link, x1,
                               x_half, mats, vec, cols, lus, pivs, cvec)
             if st != OK:
@@ -431,19 +437,31 @@ def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
                 return NOT_FINITE
         xc[:] = x1
     ang = np.empty(9)
-    st = _angles(xc[-1], lengths, q_dead, zero_by, cos_by_min, ang)
+    st = _angles(xc[-1], lengths, q_dead, chart, cos_by_min, ang)
     if st != OK:
         return st
     q = xc[-1]
     if i_ua >= 0:
         q += xc[nd + i_ua]
+    # the vibration outputs (as ErlsModel.vibration_outputs): positions relative to D
+    st, _t2, th3h, _d2, _d3, _dd2, _dd3, _ = _loop_closure(
+        q, lengths[0], lengths[1], lengths[2], lengths[3])
+    if st != 0:
+        return OUT_OF_RANGE
+    L3 = lengths[2]
     th3 = ang[2]
+    c3, s3 = math.cos(th3), math.sin(th3)
+    u9, u10 = xc[nd + i_u9], xc[nd + i_u10]
+    cx, cy = L3 * c3 + xc[nd + i_u5], L3 * s3 + xc[nd + i_u6]
+    mx, my = 0.5 * L3 * c3 + u9, 0.5 * L3 * s3 + u10
+    ch, sh = math.cos(th3h), math.sin(th3h)
     io[:2 * nd] = xc
     io[2 * nd:3 * nd] = a
-    c3, s3 = math.cos(th3), math.sin(th3)
     io[3 * nd] = q
-    io[3 * nd + 1] = -s3 * xc[nd + i_u9] + c3 * xc[nd + i_u10]
-    io[3 * nd + 2] = c3 * xc[nd + i_u9] + s3 * xc[nd + i_u10]
+    io[3 * nd + 1] = -s3 * u9 + c3 * u10
+    io[3 * nd + 2] = c3 * u9 + s3 * u10
+    io[3 * nd + 3] = -sh * (mx - 0.5 * L3 * ch) + ch * (my - 0.5 * L3 * sh)
+    io[3 * nd + 4] = (cx * my - cy * mx) / math.sqrt(cx * cx + cy * cy)
     return OK
 
 
@@ -452,7 +470,7 @@ class CompiledStep:
 
     Two flat arrays (floats, integers) carry them, so that a call converts few arguments.
     ``step(x, tau, dt_s, n_frozen, n_sub, corrector, acc)`` returns ``(status, x_new, acc_new,
-    y)`` with ``y = [q_encoder, u10_local, u9_local]`` at ``x_new``; on a status other than
+    y)`` with ``y = [q_encoder, u10_local, u9_local, u10_erls, u10_chord]`` at ``x_new``; on a status other than
     ``OK`` the other values are undefined and nothing was changed.
     """
 
@@ -472,9 +490,11 @@ class CompiledStep:
             link_off.append(link_off[-1] + ii.size)
         nodes = np.array([(lk, ix, iy) for lk, _, ix, iy in model._node_rows], dtype=np.int64)
         p = model.params
+        chart = {"A_rotation": CHART_A, "B_y": CHART_BY, "B_x": CHART_BX}[p.erls_zeroed]
         self._ic = np.concatenate([
-            [model.n_elastic, int(model._zero_by), -1 if model.i_uA is None else model.i_uA,
-             model.i_u9, model.i_u10, len(nodes), model._rot_rows.size, link_off[-1]],
+            [model.n_elastic, chart, -1 if model.i_uA is None else model.i_uA,
+             model.i_u9, model.i_u10, len(nodes), model._rot_rows.size, link_off[-1],
+             model.mesh.index["u5"], model.mesh.index["u6"]],
             link_off, *ent_i, *ent_j, nodes.ravel(), model._rot_rows, model._rot_link,
         ]).astype(np.int64)
         poles = np.asarray(poles, dtype=complex)
@@ -490,7 +510,7 @@ class CompiledStep:
             np.concatenate(coef, axis=2).ravel(),
         ]).astype(float)
         self._nd = model.ndof
-        self._y0 = np.zeros(3)
+        self._y0 = np.zeros(5)
 
     def f(self, x, tau):
         """``f(x, tau)`` compiled (the equations of ``ErlsModel.f``); ``DeadPointError`` or

@@ -11,10 +11,25 @@ import math
 
 import numpy as np
 
-from flexmpc_ros.model.erls import ErlsModel
+from dataclasses import dataclass, replace
+
+from flexmpc_ros.model.charts import ChartSwitch, chart_map
+from flexmpc_ros.model.erls import VIBRATION_OUTPUTS, ErlsModel
 from flexmpc_ros.model.integrator import FrozenTangentIntegrator
 from flexmpc_ros.model.kinematics import DeadPointError
 from flexmpc_ros.params import ActuatorSensorConfig, PlantParams
+
+
+@dataclass(frozen=True)
+class ChartSwitchRecord:
+    """One change of ERLS chart: when, from which to which, and the mechanism's energy [J]
+    written in each (the same state, so they agree to the order of the elastic rotations)."""
+
+    t_s: float
+    source: str
+    target: str
+    energy_source_j: float
+    energy_target_j: float
 
 
 class PlantFault(RuntimeError):
@@ -36,11 +51,22 @@ class PlantEmulator:
         Integrator settings (see :mod:`flexmpc_ros.model.integrator`): frozen-coefficient
         intervals per period, Pade sub-steps per interval, predictor-corrector on/off, the
         compiled kernel or the numpy reference path.
+    switch_charts : bool
+        With a crank-tip ERLS (``erls_zeroed`` ``'B_y'`` or ``'B_x'``): switch between the two
+        where the current one nears its singularity (:mod:`flexmpc_ros.model.charts`), so the
+        crank can travel its whole range. ``False``: stay in one chart (and fault at its edge).
 
     Attributes
     ----------
     x : ndarray, shape ``(nstates,)``
-        True state ``[u', q', u, q]`` (for analysis only; controllers use :meth:`measure`).
+        True state ``[u', q', u, q]`` in the current chart :attr:`chart` (for analysis only;
+        controllers use :meth:`measure`).
+    chart : str
+        The ERLS the state is written in now (``PlantParams.erls_zeroed`` at the start).
+    model : ErlsModel
+        The model of the current chart.
+    n_chart_switches : int
+    last_chart_switch : ChartSwitchRecord or None
     t_s : float
         Simulated time [s].
     last_tau_applied_nm : float
@@ -48,7 +74,8 @@ class PlantEmulator:
         Non-finite commands seen (each replaced by zero torque).
     """
 
-    output_names = ("q", "u10_local")
+    #: what :meth:`measure` returns: the encoder angle and the two vibration outputs
+    output_names = ("q",) + VIBRATION_OUTPUTS
 
     def __init__(
         self,
@@ -56,23 +83,34 @@ class PlantEmulator:
         actuator: ActuatorSensorConfig | None = None,
         q0_rad: float = 0.0,
         n_frozen: int = 1,
-        n_sub: int = 2,
+        n_sub: int = 4,
         corrector: bool = True,
         backend: str = "compiled",
+        switch_charts: bool = True,
     ):
         self.params = params or PlantParams()
         self.actuator = actuator or ActuatorSensorConfig()
-        self.model = ErlsModel(self.params)
-        self.integrator = FrozenTangentIntegrator(self.model, n_frozen=n_frozen, n_sub=n_sub,
-                                                  corrector=corrector, backend=backend)
+        self._home = self.params.erls_zeroed
+        charts = [self._home]
+        self._switch = None
+        if switch_charts and self._home in ("B_y", "B_x"):
+            charts = ["B_y", "B_x"]
+            self._switch = ChartSwitch()
+        self.models = {c: ErlsModel(replace(self.params, erls_zeroed=c)) for c in charts}
+        self.integrators = {
+            c: FrozenTangentIntegrator(m, n_frozen=n_frozen, n_sub=n_sub, corrector=corrector,
+                                       backend=backend)
+            for c, m in self.models.items()
+        }
+        self.chart = self._home
         self.nstates = self.model.nstates
         self.q0_rad = float(q0_rad)
         self.reset()
 
     def reset(self, x0: np.ndarray | None = None, q0_rad: float | None = None) -> None:
         """Back to rest at ``q0_rad`` (or to the state ``x0``), time zero, noise re-seeded."""
+        q0 = self.q0_rad if q0_rad is None else float(q0_rad)
         if x0 is None:
-            q0 = self.q0_rad if q0_rad is None else float(q0_rad)
             x0 = np.zeros(self.nstates)
             x0[-1] = q0
         x0 = np.array(x0, dtype=float)
@@ -80,25 +118,45 @@ class PlantEmulator:
             raise ValueError(f"x0 must have shape ({self.nstates},), got {x0.shape}")
         if not np.all(np.isfinite(x0)):
             raise ValueError("x0 has non-finite entries")
+        self.chart = self._home
+        if self._switch is not None and not np.any(x0[:-1]):   # at rest the charts share q
+            self.chart = self._switch.target(self._home, float(x0[-1]))
         try:
             self.model.angles(x0[-1])
         except DeadPointError as exc:
             raise ValueError(f"invalid initial crank angle: {exc}") from exc
         self.x = x0
         self.t_s = 0.0
-        self.integrator.reset()
+        for integ in self.integrators.values():
+            integ.reset()
+        self.n_chart_switches = 0
+        self.last_chart_switch: ChartSwitchRecord | None = None
         seeds = np.random.SeedSequence(self.actuator.seed).spawn(2)
         self._rng_torque = np.random.default_rng(seeds[0])
         self._rng_sensor = np.random.default_rng(seeds[1])
         self.last_tau_applied_nm = 0.0
         self.n_invalid_commands = 0
         self.n_saturated = 0
-        self._set_true_outputs(self.model.outputs(self.x))
+        self._set_true_outputs(self._outputs_of(self.x))
         self._y = self._noisy(self._y_true)
 
-    def _set_true_outputs(self, y: np.ndarray, u9_local: float | None = None) -> None:
-        self._y_true = y
-        self._u9_local = u9_local
+    @property
+    def model(self) -> ErlsModel:
+        return self.models[self.chart]
+
+    @property
+    def integrator(self) -> FrozenTangentIntegrator:
+        return self.integrators[self.chart]
+
+    def _outputs_of(self, x: np.ndarray) -> np.ndarray:
+        """``[q_encoder, u10_local, u9_local, u10_erls, u10_chord]`` at ``x`` (numpy path)."""
+        q, erls, chord = self.model.outputs(x)
+        u9l, u10l = self.model.midspan_local(x)
+        return np.array([q, u10l, u9l, erls, chord])
+
+    def _set_true_outputs(self, y5: np.ndarray) -> None:
+        self._y_all = y5                  # the layout of the compiled step's outputs
+        self._y_true = y5[[0, 3, 4]]
         self._y_true_of = self.x          # the state they belong to
 
     def _noisy(self, y: np.ndarray) -> np.ndarray:
@@ -106,8 +164,8 @@ class PlantEmulator:
         a = self.actuator
         if a.noise_q_std_rad == 0.0 and a.noise_u10_std_m == 0.0:
             return y
-        noise = self._rng_sensor.standard_normal(2)
-        return y + noise * np.array([a.noise_q_std_rad, a.noise_u10_std_m])
+        noise = self._rng_sensor.standard_normal(3)
+        return y + noise * np.array([a.noise_q_std_rad, a.noise_u10_std_m, a.noise_u10_std_m])
 
     def applied_torque(self, tau_cmd_nm: float) -> float:
         """The torque the actuator applies for a command (advances the torque-noise stream)."""
@@ -126,24 +184,24 @@ class PlantEmulator:
         return clamped
 
     def measure(self) -> np.ndarray:
-        """Measured ``[q, u10_local]`` at the current time (with sensor noise), shape ``(2,)``."""
+        """Measured ``[q, u10_erls, u10_chord]`` now (with sensor noise), shape ``(3,)``."""
         return self._y.copy()
 
     def true_outputs(self) -> np.ndarray:
-        """Noise-free ``[q, u10_local]`` at the current time.
+        """Noise-free ``[q, u10_erls, u10_chord]`` at the current time.
 
         The values the last step computed with the state (the compiled kernel's own, so that
         a noise-free measurement equals them exactly); recomputed if ``x`` was replaced.
         """
         if self._y_true_of is not self.x:
-            self._set_true_outputs(self.model.outputs(self.x))
+            self._set_true_outputs(self._outputs_of(self.x))
         return self._y_true.copy()
 
     def midspan_local(self) -> tuple[float, float]:
         """``(u9_local, u10_local)`` of the true state now (see ``ErlsModel.midspan_local``)."""
-        if self._y_true_of is not self.x or self._u9_local is None:
-            return self.model.midspan_local(self.x)
-        return self._u9_local, float(self._y_true[1])
+        if self._y_true_of is not self.x:
+            self._set_true_outputs(self._outputs_of(self.x))
+        return float(self._y_all[2]), float(self._y_all[1])
 
     def step(self, tau_cmd_nm: float, dt_s: float) -> np.ndarray:
         """Apply ``tau_cmd_nm`` for ``dt_s`` seconds; return the new measurement.
@@ -163,20 +221,40 @@ class PlantEmulator:
         try:
             x_new = integ.step(self.x, tau, dt_s)
             y = integ.last_outputs      # the compiled step checked the range and has them
-            u9_local = None
             if y is None:
                 self.model.angles(x_new[-1])
-                y = self.model.outputs(x_new)
-            else:
-                y, u9_local = y[:2], float(y[2])
+                y = self._outputs_of(x_new)
         except (DeadPointError, FloatingPointError, np.linalg.LinAlgError) as exc:
             raise PlantFault(f"plant left its valid range at t = {self.t_s:.4f} s: {exc}") from exc
+        x_prev = self.x
         self.x = x_new
         self.t_s += dt_s
         self.last_tau_applied_nm = tau
-        self._set_true_outputs(y, u9_local)
-        self._y = self._noisy(y)
+        if self._switch is not None:
+            target = self._switch.target(self.chart, x_new[-1])
+            if target != self.chart:
+                self._change_chart(target, x_prev, dt_s)
+                y = None
+        self._set_true_outputs(self._outputs_of(self.x) if y is None else y)
+        self._y = self._noisy(self._y_true)
         return self._y.copy()
+
+    def _change_chart(self, target: str, x_prev: np.ndarray, dt_s: float) -> None:
+        """Write the state in chart ``target``; the new integrator's history (the mean
+        acceleration of the period just done) is the change of the mapped velocities."""
+        src, dst = self.model, self.models[target]
+        try:
+            x_new = chart_map(src, dst, self.x)
+            v_prev = chart_map(src, dst, x_prev)[:dst.ndof]
+        except DeadPointError as exc:
+            raise PlantFault(f"plant left its valid range at t = {self.t_s:.4f} s: {exc}") from exc
+        e_src = src.kinetic_energy(self.x) + src.elastic_energy(self.x)
+        e_dst = dst.kinetic_energy(x_new) + dst.elastic_energy(x_new)
+        self.last_chart_switch = ChartSwitchRecord(self.t_s, self.chart, target, e_src, e_dst)
+        self.chart = target
+        self.integrator.set_history((x_new[:dst.ndof] - v_prev) / dt_s)
+        self.x = x_new
+        self.n_chart_switches += 1
 
     def plant_state_names(self) -> tuple[str, ...]:
         """Names of the generalized coordinates: ``q`` then the elastic ones."""

@@ -3,8 +3,8 @@ r"""The in-process closed loop: plant, observer and controller stepped as in the
 The same objects run inside the ROS 2 nodes (:func:`build_blocks`). One control period k
 (length ``Ts = ticks_per_control * plant_dt_s``)::
 
-    y_k      = plant.measure()                      # [q, u10_local] at t_k
-    xhat     = observer.step(y_k, u_{k-1})          # MPC only
+    y_k      = plant.measure()                      # [q, u10_erls, u10_chord] at t_k
+    xhat     = observer.step(y_k[[0, v]], u_{k-1})  # MPC only; v: the vibration output used
     u_k      = mpc.step(xhat, r).tau_nm  or  pid.step(r, y_k[0], Ts)
     plant.step(u_k, plant_dt_s)  x ticks_per_control   (zero-order hold)
 
@@ -21,10 +21,10 @@ import numpy as np
 from flexmpc_ros.control.mpc import MpcConfig, MpcController
 from flexmpc_ros.control.observer import KalmanObserver, ObserverConfig
 from flexmpc_ros.control.pid import PidConfig, PidController
-from flexmpc_ros.model.erls import ErlsModel
+from flexmpc_ros.model.erls import VIBRATION_OUTPUTS, ErlsModel
 from flexmpc_ros.model.plant import PlantEmulator
 from flexmpc_ros.params import PERTURBABLE, ActuatorSensorConfig, PlantParams
-from flexmpc_ros.sim.metrics import compute_metrics
+from flexmpc_ros.sim.metrics import chord_metrics, compute_metrics
 
 CONTROLLERS = ("mpc", "pid", "none")
 #: Plant integration period [s]; controllers run at a multiple of it.
@@ -90,10 +90,15 @@ class Scenario:
     observer: ObserverConfig | None = None
     pid: PidConfig | None = None
     observer_x0_scale: float | None = None
+    #: the vibration output the observer and the MPC use (spec model.md Section 3a)
+    vibration_output: str = "u10_erls"
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if self.vibration_output not in VIBRATION_OUTPUTS:
+            raise ValueError(f"vibration_output must be one of {VIBRATION_OUTPUTS}, "
+                             f"got {self.vibration_output!r}")
         ticks = self.control_dt_s / PLANT_DT_S
         if not (self.control_dt_s > 0 and abs(ticks - round(ticks)) < 1e-9 and round(ticks) >= 1):
             raise ValueError(
@@ -109,6 +114,12 @@ class Scenario:
                 )
             if not factor > 0:
                 raise ValueError(f"perturbation factor for {name} must be positive, got {factor}")
+
+    @property
+    def measured_index(self) -> int:
+        """Index of :attr:`vibration_output` in the plant's measurement ``[q, u10_erls,
+        u10_chord]``."""
+        return 1 + VIBRATION_OUTPUTS.index(self.vibration_output)
 
     @property
     def ticks_per_control(self) -> int:
@@ -139,6 +150,8 @@ class Scenario:
         cfg = self.mpc or default_mpc_config(self.control_dt_s)
         if cfg.tau_max_nm > self.tau_max_nm:
             cfg = replace(cfg, tau_max_nm=self.tau_max_nm)
+        if cfg.u10_output != self.vibration_output:
+            cfg = replace(cfg, u10_output=self.vibration_output)
         return cfg
 
     def observer_config(self) -> ObserverConfig:
@@ -165,6 +178,7 @@ class Scenario:
             "torque_noise_std_nm": self.torque_noise_std_nm,
             "seed": self.seed,
             "tau_max_nm": self.tau_max_nm,
+            "vibration_output": self.vibration_output,
         }
         if self.controller == "mpc":
             m = self.mpc_config()
@@ -188,7 +202,8 @@ class Blocks:
 
 def controller_model(scenario: Scenario):
     """The nominal model the controller knows: linearized at q0, ZOH at the control period."""
-    return ErlsModel(scenario.model).linearize(scenario.q0_rad).discretize(scenario.control_dt_s)
+    return ErlsModel(scenario.model).linearize(
+        scenario.q0_rad, scenario.vibration_output).discretize(scenario.control_dt_s)
 
 
 def build_blocks(scenario: Scenario, with_plant: bool = True) -> Blocks:
@@ -217,11 +232,12 @@ class SimResult:
     scenario: Scenario
     t_s: np.ndarray            # (N+1,) plant time
     q_rad: np.ndarray          # true crank angle at the motor (encoder, noise free)
-    u10_local_m: np.ndarray    # true follower mid-span transverse deflection
+    u10_erls_m: np.ndarray     # true mid-span deflection, the paper's quantity
+    u10_chord_m: np.ndarray    # true mid-span deflection from the follower's chord
     tau_nm: np.ndarray         # (N+1,) torque applied over [t_k, t_k+1) (last entry repeats)
     x: np.ndarray              # (N+1, nstates) true state
     t_ctrl_s: np.ndarray       # (K,) control instants
-    y_meas: np.ndarray         # (K, 2) measurements the controller saw
+    y_meas: np.ndarray         # (K, 3) measurements [q, u10_erls, u10_chord]
     tau_cmd_nm: np.ndarray     # (K,) commands
     x_hat: np.ndarray | None   # (K, n_aug) observer estimates (MPC)
     qp_status: list = field(default_factory=list)
@@ -252,13 +268,15 @@ class ControlLoop:
         self.blocks = blocks
         self.u_prev = 0.0
         self.last_mpc = None
+        self._rows = [0, blocks.scenario.measured_index]
 
     def command(self, y: np.ndarray, q_ref: float) -> float:
-        """The torque answering measurement ``y`` (updates the observer)."""
+        """The torque answering the plant's measurement ``y = [q, u10_erls, u10_chord]``
+        (updates the observer with ``q`` and the scenario's vibration output)."""
         b = self.blocks
         sc = b.scenario
         if sc.controller == "mpc":
-            xh = b.observer.step(y, self.u_prev)
+            xh = b.observer.step(y[self._rows], self.u_prev)
             res = b.mpc.step(xh, q_ref)
             self.last_mpc = res
             u = res.tau_nm
@@ -289,7 +307,7 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
     taus = np.zeros(N + 1)
     xs[0] = plant.x
     t_ctrl = np.zeros(K)
-    y_meas = np.zeros((K, 2))
+    y_meas = np.zeros((K, 3))
     cmds = np.zeros(K)
     xh = np.zeros((K, blocks.observer.augmented.nstates)) if blocks.observer else None
     its = np.zeros(K, dtype=int) if blocks.mpc else None
@@ -333,13 +351,15 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
     valid = np.all(np.isfinite(xs), axis=1)
     q = np.full(N + 1, np.nan)
     u10 = np.full(N + 1, np.nan)
+    chord = np.full(N + 1, np.nan)
     for j in np.flatnonzero(valid):
-        q[j], u10[j] = model.outputs(xs[j])
+        q[j], u10[j], chord[j] = model.outputs(xs[j])
     result = SimResult(
-        scenario, t, q, u10, taus, xs, t_ctrl, y_meas, cmds, xh, status, its, solve_t,
+        scenario, t, q, u10, chord, taus, xs, t_ctrl, y_meas, cmds, xh, status, its, solve_t,
         blocks.mpc.n_fallbacks if blocks.mpc else 0, fault,
     )
     result.metrics = compute_metrics(t, q, u10, taus, q_ref, 0.0)
+    result.metrics.update(chord_metrics(t, q, chord, taus, q_ref, 0.0))
     if fault is not None:
         result.metrics["stable"] = False
     if recorder is not None:

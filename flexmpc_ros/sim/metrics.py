@@ -22,7 +22,7 @@ METRIC_KEYS = (
     "stable",
 )
 
-#: Settling thresholds on |u10_local| [m], one per ``settle_*`` key.
+#: Settling thresholds on |u10| [m], one per ``settle_*`` key.
 SETTLE_THRESHOLDS_M = {
     "settle_1mm_ms": 1e-3,
     "settle_0p1mm_ms": 1e-4,
@@ -33,7 +33,7 @@ SETTLE_THRESHOLDS_M = {
 STABLE_WINDOW_FRACTION = 0.10  # last 10 % of the run
 STABLE_Q_BAND_FRACTION = 0.02  # |q - q_ref| within 2 % of the step
 STABLE_Q_BAND_ZERO_STEP_RAD = 1e-3  # band used when the step is zero
-STABLE_U10_MAX_M = 1e-3  # |u10_local| below 1 mm
+STABLE_U10_MAX_M = 1e-3  # |u10| below 1 mm
 STABLE_GROWTH_FACTOR = 1.10  # second half may exceed the first half's peak by 10 % ...
 STABLE_GROWTH_FLOOR_M = 1e-6  # ... plus 1 um (noise floor)
 
@@ -89,7 +89,7 @@ def _first_crossing_s(t: np.ndarray, p: np.ndarray, level: float) -> float | Non
 def compute_metrics(
     t_s,
     q_rad,
-    u10_local_m,
+    u10_m,
     tau_nm,
     q_ref_rad: float,
     t_step_s: float = 0.0,
@@ -104,8 +104,9 @@ def compute_metrics(
         Sample times [s], finite and strictly increasing, ``n >= 2``.
     q_rad : array, shape ``(n,)``
         Crank angle [rad].
-    u10_local_m : array, shape ``(n,)``
-        Transverse deflection of the follower mid-span in the follower's frame [m].
+    u10_m : array, shape ``(n,)``
+        Vibration output of the follower mid-span [m]: ``u10_erls`` for the paper's Table 2,
+        ``u10_chord`` for the second block (:func:`chord_metrics`).
     tau_nm : array, shape ``(n,)``
         Crank torque (applied or commanded) [N m].
     q_ref_rad : float
@@ -139,7 +140,7 @@ def compute_metrics(
         ``stable``
             True when all of the following hold:
 
-            1. every sample of ``q_rad``, ``u10_local_m`` and ``tau_nm`` is finite (the whole
+            1. every sample of ``q_rad``, ``u10_m`` and ``tau_nm`` is finite (the whole
                run, before the step too);
             2. in the window :math:`W`, the last 10 % of the run after the step,
                :math:`t \ge t_{end} - 0.1\,(t_{end} - t_{step})` (at least the last two
@@ -162,7 +163,7 @@ def compute_metrics(
     if n < 2:
         raise ValueError(f"t_s must have at least 2 samples, got {n}")
     q = _series("q_rad", q_rad, n)
-    u10 = _series("u10_local_m", u10_local_m, n)
+    u10 = _series("u10_m", u10_m, n)
     tau = _series("tau_nm", tau_nm, n)
     if not np.all(np.isfinite(t)):
         raise ValueError("t_s must be finite")
@@ -223,6 +224,25 @@ def compute_metrics(
 
     out["stable"] = _stable(t, q, u10, tau, q_ref, step, t_step)
     return {k: out[k] for k in METRIC_KEYS}
+
+
+#: The metrics that depend on the vibration output, reported a second time on ``u10_chord``
+#: under the keys ``chord_<key>`` (:func:`chord_metrics`).
+CHORD_KEYS = ("settle_1mm_ms", "settle_0p1mm_ms", "settle_0p02mm_ms", "peak_u10_mm")
+CHORD_PREFIX = "chord_"
+
+
+def chord_metrics(t_s, q_rad, u10_chord_m, tau_nm, q_ref_rad: float,
+                  t_step_s: float = 0.0) -> dict:
+    """The :data:`CHORD_KEYS` metrics of the chord deflection, keyed ``chord_<key>``."""
+    m = compute_metrics(t_s, q_rad, u10_chord_m, tau_nm, q_ref_rad, t_step_s)
+    return {CHORD_PREFIX + k: m[k] for k in CHORD_KEYS}
+
+
+def chord_view(metrics: dict) -> dict:
+    """``metrics`` with its ``chord_<key>`` figures under the plain keys (for a table of the
+    chord block); keys without a chord figure are left out."""
+    return {k: metrics[CHORD_PREFIX + k] for k in CHORD_KEYS if CHORD_PREFIX + k in metrics}
 
 
 def _stable(t, q, u10, tau, q_ref, step, t_step) -> bool:

@@ -94,7 +94,7 @@ def impulse_response(
     duration_s: float = 2.0,
     q0_rad: float = 0.0,
     dt_s: float = 1e-3,
-    n_sub: int = 2,
+    n_sub: int = 4,
 ) -> ImpulseResult:
     """Torque pulse on the crank from rest at ``q0``: nonlinear model vs its linearization.
 
@@ -120,13 +120,13 @@ def impulse_response(
     Y = np.empty((N + 1, 2))
     Yl = np.empty((N + 1, 2))
     X[0] = x
-    Y[0] = model.outputs(x)
+    Y[0] = model.outputs(x)[:2]            # [q_encoder, u10_erls]
     Yl[0] = lin.C @ xl + np.array([q0_rad, 0.0])
     for k in range(N):
         x = integ.step(x, tau[k], dt_s)
         xl = lin.A @ xl + lin.B[:, 0] * tau[k]
         X[k + 1] = x
-        Y[k + 1] = model.outputs(x)
+        Y[k + 1] = model.outputs(x)[:2]
         Yl[k + 1] = lin.C @ xl + np.array([q0_rad, 0.0])
     t = np.arange(N + 1) * dt_s
     return ImpulseResult(t, tau, Y[:, 0], Yl[:, 0], Y[:, 1], Yl[:, 1], X)
