@@ -41,7 +41,8 @@ def _swing_torques() -> np.ndarray:
         if t < LEG_S:
             w = math.pi / LEG_S
             s = w * t
-            q, dq, ddq = a * (1 - math.cos(s)) / 2, a * w * math.sin(s) / 2, a * w * w * math.cos(s) / 2
+            q = a * (1 - math.cos(s)) / 2
+            dq, ddq = a * w * math.sin(s) / 2, a * w * w * math.cos(s) / 2
         elif t < 3 * LEG_S:
             w = math.pi / (2 * LEG_S)
             s = w * (t - LEG_S)

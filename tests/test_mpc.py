@@ -46,7 +46,7 @@ COUPLING_M = 0.03  # modal deflection per unit crank acceleration mass term [m r
 DT_S = 1e-3
 
 
-def toy_system(dt_s=DT_S, outputs=("q", "u10_local")) -> LinearSystem:
+def toy_system(dt_s=DT_S, outputs=("q", "u10_erls")) -> LinearSystem:
     """Rigid crank + one mode: states [q, dq, e, de], input tau, outputs by name."""
     w = 2.0 * math.pi * F_MODE_HZ
     A = np.array([[0.0, 1.0, 0.0, 0.0],
@@ -54,7 +54,7 @@ def toy_system(dt_s=DT_S, outputs=("q", "u10_local")) -> LinearSystem:
                   [0.0, 0.0, 0.0, 1.0],
                   [0.0, 0.0, -w * w, -2.0 * ZETA * w]])
     B = np.array([[0.0], [1.0 / J_KGM2], [0.0], [-COUPLING_M / J_KGM2]])
-    rows = {"q": [1.0, 0.0, 0.0, 0.0], "u10_local": [0.0, 0.0, 1.0, 0.0],
+    rows = {"q": [1.0, 0.0, 0.0, 0.0], "u10_erls": [0.0, 0.0, 1.0, 0.0],
             "defl": [0.0, 0.0, 1.0, 0.0]}
     C = np.array([rows[name] for name in outputs])
     cont = LinearSystem(A, B, C, np.zeros((len(outputs), 1)), None,
@@ -152,7 +152,7 @@ def test_config_validation(kw, match):
 def test_constructor_rejects_unsuitable_systems():
     sys = toy_system()
     cont = LinearSystem(np.eye(2), np.ones((2, 1)), np.eye(2), np.zeros((2, 1)), None,
-                        output_names=("q", "u10_local"))
+                        output_names=("q", "u10_erls"))
     with pytest.raises(ValueError, match="discrete"):
         MpcController(cont)
     two_in = LinearSystem(sys.A, np.hstack([sys.B, sys.B]), sys.C, np.zeros((2, 2)), DT_S,
@@ -169,7 +169,7 @@ def test_constructor_rejects_unsuitable_systems():
 def _closed_form_gain(sys, cfg):
     """Unconstrained MPC gain K: tau = tau_prev + K @ [x, tau_prev, r] (normal equations)."""
     hp, hc, n = cfg.hp, cfg.hc, sys.nstates
-    iq, iu = sys.output_index("q"), sys.output_index("u10_local")
+    iq, iu = sys.output_index("q"), sys.output_index("u10_erls")
     theta = np.stack([simulate_plan(sys, np.zeros(n), 0.0, np.eye(hc)[j], hp)
                       for j in range(hc)], axis=-1)                      # (hp, p, hc)
     hold = np.array([[1.0 if j <= min(i, hc - 1) else 0.0 for j in range(hc)]
@@ -211,7 +211,7 @@ def test_unconstrained_step_equals_closed_form_gain():
 def test_outputs_are_found_by_name_not_position():
     cfg = tight(tau_max_nm=1e6, dtau_max_nm=1e6)
     a = MpcController(toy_system(), cfg)
-    b = MpcController(toy_system(outputs=("u10_local", "q")), cfg)
+    b = MpcController(toy_system(outputs=("u10_erls", "q")), cfg)
     x = np.array([0.05, -0.2, 2e-4, 0.0])
     ra, rb = a.step(x, 0.2), b.step(x, 0.2)
     assert ra.tau_nm == pytest.approx(rb.tau_nm, abs=TOL["same_solution_nm"])
@@ -487,7 +487,7 @@ def test_delay_model_predicts_the_delayed_plant_and_tracks():
 
 def tail_model(sys, form, w_q, w_u10, w_tau=0.0):
     """The terminal LQ problem written out independently: (A, B, Q0, rest state of q = 1)."""
-    iq, iu = sys.output_index("q"), sys.output_index("u10_local")
+    iq, iu = sys.output_index("q"), sys.output_index("u10_erls")
     Q0 = w_q * np.outer(sys.C[iq], sys.C[iq]) + w_u10 * np.outer(sys.C[iu], sys.C[iu])
     x_ref = np.array([1.0, 0.0, 0.0, 0.0])  # the crank at rest at q = 1, the mode at rest
     if form == "lqr":
@@ -522,7 +522,7 @@ def plan_end(sys, x0, tau_prev, dtau, hp, delay=False):
 def _closed_form_with_terminal(sys, cfg, Pf, xi_ref):
     """First move of the unconstrained MPC with a terminal cost, by weighted least squares."""
     hp, hc, n = cfg.hp, cfg.hc, sys.nstates
-    iq, iu = sys.output_index("q"), sys.output_index("u10_local")
+    iq, iu = sys.output_index("q"), sys.output_index("u10_erls")
     delay = cfg.delay_steps == 1
     moves = cfg.terminal_cost == "lqr_moves"
     ev, V = np.linalg.eigh(Pf)
@@ -772,7 +772,7 @@ def test_terminal_cost_on_the_four_bar_model(dt_s):
     e_q[plant.state_index("q")] = 1.0 / plant.C[plant.output_index("q"), plant.state_index("q")]
     np.testing.assert_allclose(ctrl.terminal_rest_state, e_q, atol=1e-9)
     # Riccati residual of P = Pf + Q0 (the tail model written out here)
-    iq, iu = plant.output_index("q"), plant.output_index("u10_local")
+    iq, iu = plant.output_index("q"), plant.output_index("u10_erls")
     Av = np.block([[plant.A, plant.B], [np.zeros((1, n)), np.ones((1, 1))]])
     Bv = np.vstack([plant.B, [[1.0]]])
     Cq, Cu = np.append(plant.C[iq], 0.0), np.append(plant.C[iu], 0.0)

@@ -174,7 +174,7 @@ def _rclpy_clock(d: dict):
 
 CASES = [
     (T.JOINT_STATE, M.joint_state(0, ()), _rclpy_joint_state),
-    (T.JOINT_STATE, M.joint_state(1_234_567_891, T.MEASUREMENT_NAMES, [0.5, -1.25e-4]),
+    (T.JOINT_STATE, M.joint_state(1_234_567_891, T.MEASUREMENT_NAMES, [0.5, -1.25e-4, -2.5e-5]),
      _rclpy_joint_state),
     (T.JOINT_STATE,
      M.joint_state(3_000_000_001, T.PLANT_STATE_NAMES, np.linspace(-1, 1, len(T.PLANT_STATE_NAMES)),

@@ -20,7 +20,7 @@ import numpy as np
 
 from flexmpc_ros.analysis import studies as S
 from flexmpc_ros.analysis.plots import plot_runs, plot_series
-from flexmpc_ros.sim.metrics import PAPER_TABLE2, format_table
+from flexmpc_ros.sim.metrics import PAPER_TABLE2, format_table, format_tables
 
 #: Study keys of ``report.json["studies"]``, in report order.
 STUDY_KEYS = ("model_accuracy", "observer", "nominal_mpc", "robustness", "tuning",
@@ -28,7 +28,7 @@ STUDY_KEYS = ("model_accuracy", "observer", "nominal_mpc", "robustness", "tuning
 
 #: Keys whose value may be ``null`` in report.json, and what ``null`` means there.
 NULLABLE_KEYS = {
-    "settle_1mm_ms": "|u10_local| still at or above 1 mm at the end of the run",
+    "settle_1mm_ms": "|u10_erls| still at or above 1 mm at the end of the run",
     "settle_0p1mm_ms": "still at or above 0.1 mm at the end",
     "settle_0p02mm_ms": "still at or above 0.02 mm at the end",
     "overshoot_pct": "no finite crank angle",
@@ -92,7 +92,7 @@ OBSERVER_UNITS = {
     "u1": ("u1 (B x; stands in for the paper's u2)", "um", 1e6),
     "u10": ("u10 (mid-span M y, nodal)", "mm", 1e3),
     "u12": ("u12 (follower rotation at D)", "mrad", 1e3),
-    "u10_local": ("u10_local (measured output)", "mm", 1e3),
+    "u10_erls": ("u10_erls (measured output)", "mm", 1e3),
 }
 
 
@@ -205,10 +205,10 @@ def section_model(big: dict, small: dict, out: Path) -> Section:
     figs.append("model_q.png")
     du = big["u10_nonlinear"] - big["u10_linear"]
     plot_series([
-        {"ylabel": "u10_local [mm]", "lines": [
+        {"ylabel": "u10_erls [mm]", "lines": [
             ("nonlinear", t, 1e3 * big["u10_nonlinear"]),
             {"label": "linearized at q0", "x": t, "y": 1e3 * big["u10_linear"], "style": "--"}]},
-        {"ylabel": "u10_local error [mm]", "lines": [("nonlinear - linearized", t, 1e3 * du)]},
+        {"ylabel": "u10_erls error [mm]", "lines": [("nonlinear - linearized", t, 1e3 * du)]},
     ], out / "model_u10.png",
         title=f"Follower mid-span deflection after the {T:g} N m pulse (paper Fig. 6a-b)")
     figs.append("model_u10.png")
@@ -230,7 +230,7 @@ def section_model(big: dict, small: dict, out: Path) -> Section:
             ("nonlinear", tl, 1e3 * np.rad2deg(small["q_nonlinear"])),
             {"label": "linearized at q0", "x": tl, "y": 1e3 * np.rad2deg(small["q_linear"]),
              "style": "--"}]},
-        {"ylabel": "u10_local [um]", "lines": [
+        {"ylabel": "u10_erls [um]", "lines": [
             ("nonlinear", tl, 1e6 * small["u10_nonlinear"]),
             {"label": "linearized at q0", "x": tl, "y": 1e6 * small["u10_linear"],
              "style": "--"}]},
@@ -264,7 +264,7 @@ def section_model(big: dict, small: dict, out: Path) -> Section:
             ["pulse", "travel at end (deg)", "q error max within 40 deg, from 10 ms (%)",
              f"same, from {late_ms:g} ms (%)", "q error at end (%)",
              "q error at 40 deg travelled (%)",
-             "peak \\|u10_local\\| (mm)", "max u10 error (% of peak)"],
+             "peak \\|u10_erls\\| (mm)", "max u10 error (% of peak)"],
             [row(f"{T:g} N m", e, bd), row(f"{Ts_:g} N m", es, sd)]),
         "\n**Finding.** The paper reports the crank error below 0.1 % up to 40 deg and after "
         f"2 s. Our {T:g} N m response "
@@ -283,7 +283,7 @@ def section_model(big: dict, small: dict, out: Path) -> Section:
         f"{fmt(sd['q_err_pct_max_late'], '{:.3f}')} % and "
         f"{fmt(es['q_err_pct_final'], '{:.3f}')} % at the end"
         + (": within 0.1 %." if small_ok else ".")
-        + f" The u10_local error stays within 20 % of its peak up to {u10_lim:g} deg of travel "
+        + f" The u10_erls error stays within 20 % of its peak up to {u10_lim:g} deg of travel "
         f"(paper: 40 deg) and reaches {e['u10_err_pct_of_peak']:.1f} % of the peak at most.\n",
         _md_table(["q (deg)", "reflected inertia (kg m^2)", "change from 0 deg (%)"],
                   [[fmt(r["q_deg"], "{:.0f}"), fmt(r["inertia_kgm2"], "{:.5f}"),
@@ -294,7 +294,7 @@ def section_model(big: dict, small: dict, out: Path) -> Section:
                     fmt(b["u10_err_pct_of_peak_max"], "{:.1f}")] for b in e["by_travel"]]),
         "\n" + _img("model_q.png", "Crank angle, nonlinear vs linearized, and the relative "
                     "error against time for both pulses (log scale)."),
-        _img("model_u10.png", "Mid-span deflection u10_local and its linearization error."),
+        _img("model_u10.png", "Mid-span deflection u10_erls and its linearization error."),
         _img("model_travel.png", "Errors against the angle travelled from q0."),
         _img("model_small.png", f"The {Ts_:g} N m pulse: the linearization holds."),
     ]
@@ -361,7 +361,7 @@ def section_observer(big: dict, out: Path) -> Section:
         "The nonlinear plant's free response after the 5 N m pulse of Section 1. A Kalman "
         "observer on the nominal model linearized at q0 (Ts = 1 ms, the observer settings of "
         "scenario S0, error poles within radius "
-        f"{fmt(ob['spectral_radius'], '{:.3f}')}) sees only [q_encoder, u10_local]; it starts at "
+        f"{fmt(ob['spectral_radius'], '{:.3f}')}) sees only [q_encoder, u10_erls]; it starts at "
         f"t0 = {ob['t0_s'] * 1e3:g} ms (end of the pulse) with {ob['x0_scale']:g} times the true "
         "state (sign flipped, 30 % too large, as in the paper). The true nonlinear state maps "
         "to the linear model's deviation state by name (q deviation = q - q0). The paper's u2 "
@@ -375,10 +375,10 @@ def section_observer(big: dict, out: Path) -> Section:
              "max error, last 10 % of the run (%)"], rows),
         f"\nThe crank travels {ob['q_travel_deg']:.0f} deg during the run and the follower turns "
         f"by {ob['follower_turn_deg']:.1f} deg; as the mechanism leaves q0 the observer's linear "
-        "model no longer matches the plant (Section 1). The measured u10_local = -sin(th3) u9 + "
-        "cos(th3) u10 is tracked throughout, but the model splits it between the nodal u9 and "
-        "u10 with the follower angle th3 at q0, so the late error of the nodal u10 measures "
-        "that mismatch, not the observer's convergence.\n",
+        "model no longer matches the plant (Section 1). The measured u10_erls is tracked "
+        "throughout, but the linear model maps it to the nodal u9, u10 and the hub wind-up with "
+        "the follower angle th3 at q0, so the late error of the nodal u10 measures that "
+        "mismatch, not the observer's convergence.\n",
         _img("observer_states.png", "True (nonlinear plant) and estimated signals, first "
              f"{T_OBSERVER_MAX_S * 1e3:g} ms; the first estimate drawn is the prior after its "
              "correction by the first measurement."),
@@ -416,7 +416,7 @@ def section_nominal(r: dict, out: Path) -> Section:
         {"ylabel": "|q_ref - q| [rad]", "logy": True, "xlim": xl,
          "lines": [(None, t, np.maximum(np.abs(err), 1e-9))]},
         {"ylabel": "u9_local (axial) [um]", "xlim": xl, "lines": [(None, t, 1e6 * r["u9_m"])]},
-        {"ylabel": "u10_local [mm]", "xlim": xl, "lines": [(None, t, 1e3 * r["u10_m"])]},
+        {"ylabel": "u10_erls [mm]", "xlim": xl, "lines": [(None, t, 1e3 * r["u10_m"])]},
         {"ylabel": "torque [N m]", "xlim": xl,
          "lines": [{"label": None, "x": t, "y": r["tau_nm"], "drawstyle": "steps-post"}]},
     ], out / "mpc_nominal.png",
@@ -436,7 +436,7 @@ def section_nominal(r: dict, out: Path) -> Section:
     md = [
         f"Scenario S0: plant at rest at q0 = 0, reference step to {ref:g} rad at t = 0, "
         f"|tau| <= {r['scenario']['tau_max_nm']:g} N m, {r['scenario']['duration_s']:g} s; the "
-        "MPC knows the nominal model linearized at q0 and sees q and u10_local through the "
+        "MPC knows the nominal model linearized at q0 and sees q and u10_erls through the "
         f"observer. Horizons Hp = {r['scenario'].get('hp')}, Hc = {r['scenario'].get('hc')} "
         "(the defaults when this report ran).\n",
         format_table([("MPC @ 1 kHz", m)], PAPER_TABLE2),
@@ -518,7 +518,7 @@ def section_robustness(results: dict, out: Path) -> Section:
         "",
     ]
     for (_, png, what, _fig) in ROBUST_FIGURES:
-        md.append(_img(png, f"Robustness to {what}; bottom: u10_local zoomed, settling "
+        md.append(_img(png, f"Robustness to {what}; bottom: u10_erls zoomed, settling "
                        "thresholds dotted."))
     data = {
         "paper_figures": [f[3] for f in ROBUST_FIGURES],
@@ -556,7 +556,7 @@ def section_tuning(results: dict, out: Path) -> Section:
         {"ylabel": "q [rad]", "xlim": xl, "hlines": [(ref, "reference")], "lines": lines_q},
         {"ylabel": "q [rad] (zoom)", "xlim": xl, "ylim": (0.9 * ref, 1.1 * ref),
          "hlines": [ref], "lines": lines_z},
-        {"ylabel": "u10_local [mm]", "xlim": xl, "lines": lines_u10},
+        {"ylabel": "u10_erls [mm]", "xlim": xl, "lines": lines_u10},
         {"ylabel": "u9_local (axial) [um]", "xlim": xl, "lines": lines_u9},
     ], out / "tuning_fc.png", title="Control frequency 1 kHz vs 100 Hz (paper Fig. 19)")
     figs.append("tuning_fc.png")
@@ -592,7 +592,7 @@ def section_tuning(results: dict, out: Path) -> Section:
         "### Control horizon (Fig. 20)\n",
         format_table([(_horizon_label(r) if r is not fast else
                        f"Hc = {r['scenario']['hc']} (S0)", r["metrics"]) for r in hc_runs]),
-        "\n" + _img("tuning_hc.png", "Hc on the nominal plant; bottom: u10_local zoomed."),
+        "\n" + _img("tuning_hc.png", "Hc on the nominal plant; bottom: u10_erls zoomed."),
         "### Prediction horizon on the combined mismatch (Fig. 21)\n",
         f"Plant: {comb} (the model overestimates L1 by 10 %, m and E by 30 %; the actuator "
         "gives 30 % more torque). The paper's MPC (Hp = 55, Hc = 15) goes unstable and needs "
@@ -627,7 +627,7 @@ def section_pid(results: dict, out: Path) -> Section:
     plot_runs([_series(r) for r in runs], out / "pid_vs_mpc.png",
               q_ref_rad=runs[0]["q_ref_rad"], zoom_u10_mm=ZOOM_U10_MM,
               title="PID vs MPC on S0 (paper Fig. 22)")
-    table = format_table(table2_rows(results), PAPER_TABLE2)
+    table = format_tables(table2_rows(results), PAPER_TABLE2)
     pid, mpc = results["pid"]["metrics"], results["mpc_1khz"]["metrics"]
     ratio = settle_ratio(pid["settle_0p02mm_ms"], mpc["settle_0p02mm_ms"])
     md = [
@@ -638,7 +638,7 @@ def section_pid(results: dict, out: Path) -> Section:
         f"\nPID settle-to-0.02 mm / MPC @ 1 kHz: {fmt(ratio, '{:.1f}')} x "
         f"(target >= {PID_SETTLE_FACTOR:g} x); PID overshoot "
         f"{fmt(pid['overshoot_pct'], '{:.1f}')} % (paper 34.74 %).\n",
-        _img("pid_vs_mpc.png", "PID and MPC: q, u10_local, torque and u10_local zoomed."),
+        _img("pid_vs_mpc.png", "PID and MPC: q, u10_erls, torque and u10_erls zoomed."),
     ]
     data = {
         "paper_figures": [22],
@@ -741,7 +741,7 @@ def evaluate_targets(sections: list[Section]) -> list[dict]:
               if b["to_deg"] <= 40]
     v = max(bins40) if bins40 else None
     out.append(_target("model_u10_20pct_within_40deg",
-                       "5 N m pulse: u10_local error within 20 % of its peak up to 40 deg "
+                       "5 N m pulse: u10_erls error within 20 % of its peak up to 40 deg "
                        "(the paper's figure)",
                        f"{fmt(v, '{:.1f}')} %", v is not None and v <= 20.0, v))
     v = ma["small_impulse"]["derived"]["q_err_pct_max_late"]
@@ -811,7 +811,7 @@ def render_markdown(sections: list[Section], targets: list[dict], meta: dict) ->
                     "settling times and verdicts are not comparable with the paper's.\n")
     head.append(
         "\nAll simulations run the nonlinear ERLS plant in process (1 ms plant period), the "
-        "controllers see only the measured q and u10_local, and the MPC and observer know only "
+        "controllers see only the measured q and u10_erls, and the MPC and observer know only "
         "the nominal model linearized at q0. Numbers: `report.json` (same keys as below). "
         "Times are ms after the reference step; 'not settled': still above the threshold at "
         "the end of the run.\n")

@@ -1,11 +1,13 @@
 """Metrics and summaries of recorded runs (:class:`~flexmpc_ros.recording.reader.RunData`).
 
 Step-response metrics come from :func:`flexmpc_ros.sim.metrics.compute_metrics` on the true
-plant state (``/flexmpc/plant_state``: ``q``, ``u10_local`` and the applied torque, the effort of
-``q``); a recording without it (e.g. of real hardware) falls back to the measurements and the
-commanded torque. The reference value and step time come from ``/flexmpc/reference`` (its last
-value, and the stamp at which it last changed), else from the run metadata (``step_rad`` or
-``q_ref_rad``, ``t_step_s``).
+plant state (``/flexmpc/plant_state``: ``q``, the vibration outputs ``u10_erls`` (Table 2) and
+``u10_chord`` (the ``chord_*`` block) and the applied torque, the effort of ``q``); a recording
+without it (e.g. of real hardware) falls back to the measurements and the commanded torque.
+Recordings from before the two outputs carry ``u10_local`` only, which is read as the u10.
+The reference value and step time come from ``/flexmpc/reference`` (its last value, and the
+stamp at which it last changed), else from the run metadata (``step_rad`` or ``q_ref_rad``,
+``t_step_s``).
 
 Realtime runs (metadata ``mode == "realtime"``) add, with the plant tick ``h`` (median spacing
 of the ``/flexmpc/applied_command`` stamps) and the control period ``Ts`` (metadata ``dt_s``,
@@ -47,7 +49,7 @@ from ..recording.topics import (
     REFERENCE,
     TORQUE_COMMAND,
 )
-from ..sim.metrics import compute_metrics
+from ..sim.metrics import chord_metrics, compute_metrics
 
 NS_PER_S = 1e9
 #: topics published once per plant tick (the measurement only every control period)
@@ -76,23 +78,27 @@ def _zoh(t_query_ns: np.ndarray, t_ns: np.ndarray, values: np.ndarray) -> np.nda
 
 
 def response_series(run: RunData) -> dict:
-    """The step-response series of a run: stamps, q, u10_local, torque, and their source.
+    """The step-response series of a run: stamps, q, u10 (the paper's u10_erls), u10_chord,
+    torque, and their source.
 
     Returns
     -------
     dict
         ``t_ns`` (int64, ``(n,)``, strictly increasing), ``t_s``, ``q_rad``, ``u10_m``,
-        ``tau_nm`` (``(n,)``) and ``source`` (``"plant_state"`` or ``"measurement"``).
+        ``u10_chord_m`` (NaN where not recorded), ``tau_nm`` (``(n,)``) and ``source``
+        (``"plant_state"`` or ``"measurement"``).
 
     Raises
     ------
     NoDataError
-        If neither plant_state (with ``q`` and ``u10_local``) nor measurement has two samples.
+        If neither plant_state (with ``q`` and a u10) nor measurement has two samples.
     """
     ps = run.joint(PLANT_STATE)
-    if len(ps) >= 2 and ps.has("q") and ps.has("u10_local"):
-        t_ns, q, u10, tau = _sorted_unique(
-            ps.stamp_ns, ps.column("q"), ps.column("u10_local"), ps.column("q", "effort")
+    u10_name = next((n for n in ("u10_erls", "u10_local") if ps.has(n)), None)
+    if len(ps) >= 2 and ps.has("q") and u10_name is not None:
+        chord = ps.column("u10_chord") if ps.has("u10_chord") else np.full(len(ps), np.nan)
+        t_ns, q, u10, chord, tau = _sorted_unique(
+            ps.stamp_ns, ps.column("q"), ps.column(u10_name), chord, ps.column("q", "effort")
         )
         source = "plant_state"
         if not np.any(np.isfinite(tau)):  # no effort recorded: use the applied commands
@@ -106,7 +112,10 @@ def response_series(run: RunData) -> dict:
             )
         i_q = ms.index("crank") if ms.has("crank") else 0
         i_u = ms.index("follower_midspan") if ms.has("follower_midspan") else 1
-        t_ns, q, u10 = _sorted_unique(ms.stamp_ns, ms.position[:, i_q], ms.position[:, i_u])
+        chord = (ms.position[:, ms.index("follower_midspan_chord")]
+                 if ms.has("follower_midspan_chord") else np.full(len(ms), np.nan))
+        t_ns, q, u10, chord = _sorted_unique(ms.stamp_ns, ms.position[:, i_q],
+                                             ms.position[:, i_u], chord)
         tau = _command_torque(run, t_ns, TORQUE_COMMAND)
         source = "measurement"
     return {
@@ -114,6 +123,7 @@ def response_series(run: RunData) -> dict:
         "t_s": t_ns.astype(np.float64) / NS_PER_S,
         "q_rad": q,
         "u10_m": u10,
+        "u10_chord_m": chord,
         "tau_nm": tau,
         "source": source,
     }
@@ -338,6 +348,9 @@ def run_metrics(run: RunData, *, on_time_tol_ticks: float = 0.5) -> dict:
             f"({s['t_s'][-1]:.6g} s)"
         )
     out = compute_metrics(s["t_s"], s["q_rad"], s["u10_m"], s["tau_nm"], q_ref, t_step)
+    if np.any(np.isfinite(s["u10_chord_m"])):
+        out.update(chord_metrics(s["t_s"], s["q_rad"], s["u10_chord_m"], s["tau_nm"], q_ref,
+                                 t_step))
     out.update({
         "q_ref_rad": q_ref,
         "t_step_s": t_step,

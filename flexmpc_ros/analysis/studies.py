@@ -44,7 +44,7 @@ OBSERVER_T0_S = IMPULSE_WIDTH_S
 #: Signals whose estimation error is reported: state coordinates of the model, plus the
 #: measured output. The paper's u2 (B's Y) is the zeroed ERLS coordinate of the default model,
 #: so u1 (B's X) stands in for it.
-OBSERVER_SIGNALS = ("q", "u1", "u10", "u12", "u10_local")
+OBSERVER_SIGNALS = ("q", "u1", "u10", "u12", "u10_erls")
 #: Error threshold, as a fraction of each signal's amplitude (paper Section 4.2).
 OBSERVER_ERR_FRACTION = 0.10
 #: Short window [s] of the observer's "falls below 10 % and stays" figure (paper Figs. 7-10
@@ -180,17 +180,15 @@ def run_closed_loop(scenario: Scenario, label: str = "", group: str = "") -> dic
     Returns
     -------
     dict
-        ``t_s``, ``q_rad``, ``u10_m``, ``u9_m`` (axial mid-span displacement in the
+        ``t_s``, ``q_rad``, ``u10_m`` (u10_erls), ``u10_chord_m``, ``u9_m`` (axial mid-span
+        displacement in the
         follower's frame), ``tau_nm``: arrays of shape ``(N+1,)``; ``q_ref_rad``, ``metrics``,
         ``fault``, ``scenario`` (its description), ``qp`` (iteration and solve-time medians,
         fallbacks; MPC only), ``wall_s``.
     """
     t0 = time.perf_counter()
     res = simulate(scenario)
-    model = ErlsModel(scenario.plant_params())
-    u9 = np.full(res.t_s.shape, np.nan)
-    for j in np.flatnonzero(np.all(np.isfinite(res.x), axis=1)):
-        u9[j] = model.u_local(res.x[j], "u9")
+    u9 = res.outputs[:, 2]                  # u9_local of every sample
     qp = None
     if res.qp_iterations is not None and len(res.qp_iterations):
         n_ok = sum(1 for s in res.qp_status if "solved" in str(s).lower())
@@ -210,7 +208,8 @@ def run_closed_loop(scenario: Scenario, label: str = "", group: str = "") -> dic
         "group": group,
         "t_s": res.t_s,
         "q_rad": res.q_rad,
-        "u10_m": res.u10_local_m,
+        "u10_m": res.u10_erls_m,
+        "u10_chord_m": res.u10_chord_m,
         "u9_m": u9,
         "tau_nm": res.tau_nm,
         "q_ref_rad": scenario.q_ref_rad,
@@ -358,7 +357,7 @@ def observer_study(t_s, tau_nm, x_true, params: PlantParams, q0_rad: float = 0.0
     starts at ``t0`` with the prior :math:`\hat x = s\,(x - x_0)`, :math:`s` = ``x0_scale``:
     the true nonlinear state mapped to the linear model's deviation state (same coordinate
     names; the ``q`` deviation is :math:`q - q_0`), disturbance states zero. It then runs on
-    the measurements ``[q_encoder, u10_local]`` of every sample with the torque of the sample
+    the measurements ``[q_encoder, u10_erls]`` of every sample with the torque of the sample
     before.
 
     Parameters
@@ -417,19 +416,19 @@ def observer_study(t_s, tau_nm, x_true, params: PlantParams, q0_rad: float = 0.0
     xh = np.empty((K, n_aug))
     y_true = np.empty(K)
     for j, k in enumerate(range(k0, t.size)):
-        y = model.outputs(x_true[k])
+        y = model.outputs(x_true[k])[:2]          # [q_encoder, u10_erls]
         y_true[j] = y[1]
         xh[j] = obs.step(y, tau_nm[k - 1] if k > 0 else 0.0)
     tk = t[k0:] - t[k0]
     y_hat = xh @ obs.augmented.C.T + 0.0  # D u is zero for the mid-span output
-    iu = sys.output_index("u10_local")
+    iu = sys.output_index("u10_erls")
     short_s = min(OBSERVER_SHORT_WINDOW_S, float(tk[-1]))
     short = tk <= short_s + 1e-12
     tail = short & (tk >= 0.5 * short_s)
     final = tk >= 0.9 * tk[-1]
     signals = {}
     for name in OBSERVER_SIGNALS:
-        if name == "u10_local":
+        if name == "u10_erls":
             true, est = y_true, y_hat[:, iu]
         else:
             i = sys.state_index(name)
@@ -459,9 +458,9 @@ def observer_study(t_s, tau_nm, x_true, params: PlantParams, q0_rad: float = 0.0
         "config": asdict(obs.config),
         "short_window_s": short_s,
         "q_travel_deg": float(np.rad2deg(np.max(np.abs(x_dev[k0:, iq])))),
-        # the measured u10_local = -sin(th3) u9 + cos(th3) u10 with th3(q); the observer's
-        # model uses th3(q0), so as the follower turns it splits the measured deflection
-        # between the nodal u9 and u10 with the wrong angle
+        # the measured u10_erls depends on th3(q); the observer's model uses th3(q0), so as
+        # the follower turns it splits the measured deflection between the nodal u9 and u10
+        # with the wrong angle
         "follower_turn_deg": float(np.rad2deg(
             model.angles(float(x_true[-1, -1])).th[FOLLOWER]
             - model.angles(float(x_true[k0, -1])).th[FOLLOWER])),

@@ -52,7 +52,7 @@ def run(args) -> int:
         runs.append(r)
 
     from ..analysis.runs import reference_step, response_series, run_label, unique_labels
-    from ..sim.metrics import PAPER_TABLE2, format_table
+    from ..sim.metrics import PAPER_TABLE2, format_tables
 
     labels = list(args.labels) if args.labels else [run_label(r) for r in runs]
     labels = unique_labels(labels, [r.path for r in runs])
@@ -103,7 +103,7 @@ def run(args) -> int:
             obj["plot"] = str(args.plot)
         print(json.dumps(jsonable(obj), allow_nan=False))
     else:
-        sys.stdout.write(format_table(rows, paper=paper))
+        sys.stdout.write(format_tables(rows, paper=paper))
         for e in entries:
             print(f"  {e['label']}: {e['file']}")
         if args.plot is not None:

@@ -138,7 +138,7 @@ def _section_jobs(R, results: dict, out: Path) -> list:
 def run(args) -> int:
     from flexmpc_ros.analysis import report as R
     from flexmpc_ros.analysis import studies as S
-    from flexmpc_ros.sim.metrics import PAPER_TABLE2, format_table
+    from flexmpc_ros.sim.metrics import PAPER_TABLE2, format_tables
 
     parser = args._parser
     jobs = (os.cpu_count() or 1) if args.jobs is None else args.jobs
@@ -194,7 +194,7 @@ def run(args) -> int:
     md_path, json_path, doc = R.write_report(sections, targets, meta, R.run_records(results),
                                              out)
     bar.close(f"{len(tasks)} simulations in {t_sim:.1f} s, report in {wall:.1f} s")
-    table = format_table(R.table2_rows(results), PAPER_TABLE2)
+    table = format_tables(R.table2_rows(results), PAPER_TABLE2)
     n_pass = sum(t["pass"] for t in targets)
     human = [
         "Table 2 (S0" + (", quick: shortened runs" if args.quick else "") + "):",

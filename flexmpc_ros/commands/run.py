@@ -174,9 +174,9 @@ def run(args) -> int:
         emit_json(out)
         return status_code
     from flexmpc_ros.analysis.runs import run_label
-    from flexmpc_ros.sim.metrics import format_table
+    from flexmpc_ros.sim.metrics import format_tables
 
-    print(format_table([(run_label(run_data), metrics)]))
+    print(format_tables([(run_label(run_data), metrics)]))
     sp = res.steps_per_wall_s
     print(f"{res.mode} run over ROS 2 (domain {res.domain_id}): {res.wall_s:.2f} s wall"
           + (f", {sp:.0f} plant periods per wall second" if sp else ""))

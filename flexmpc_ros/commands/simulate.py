@@ -74,11 +74,11 @@ def run(args) -> int:
     if args.json:
         emit_json(out)
     else:
-        from flexmpc_ros.sim.metrics import format_table
+        from flexmpc_ros.sim.metrics import format_tables
 
         label = {"mpc": f"MPC @ {sc.control_dt_s and 1 / sc.control_dt_s:g} Hz", "pid": "PID",
                  "none": "open loop"}[sc.controller]
-        print(format_table([(label, res.metrics)]))
+        print(format_tables([(label, res.metrics)]))
         if res.fault:
             print(f"plant fault: {res.fault}")
         if args.out:

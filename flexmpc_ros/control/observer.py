@@ -383,7 +383,7 @@ class KalmanObserver:
     Parameters
     ----------
     sys : LinearSystem
-        Discrete plant model (``dt_s`` set), outputs named ``"q"`` and/or ``"u10_local"``.
+        Discrete plant model (``dt_s`` set), outputs named ``"q"`` and/or a u10 (``"u10_erls"``, ``"u10_chord"``, ``"u10_local"``).
     config : ObserverConfig
         Noise model and disturbance model.
 
@@ -414,7 +414,7 @@ class KalmanObserver:
     Raises
     ------
     ValueError
-        If ``sys`` is continuous, has an output other than ``"q"`` and ``"u10_local"``, or the
+        If ``sys`` is continuous, has an output other than ``"q"`` and a u10, or the
         augmented model is not detectable (no stabilizing Riccati solution).
     """
 

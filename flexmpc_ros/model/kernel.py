@@ -470,8 +470,8 @@ class CompiledStep:
 
     Two flat arrays (floats, integers) carry them, so that a call converts few arguments.
     ``step(x, tau, dt_s, n_frozen, n_sub, corrector, acc)`` returns ``(status, x_new, acc_new,
-    y)`` with ``y = [q_encoder, u10_local, u9_local, u10_erls, u10_chord]`` at ``x_new``; on a status other than
-    ``OK`` the other values are undefined and nothing was changed.
+    y)`` with ``y = [q_encoder, u10_local, u9_local, u10_erls, u10_chord]`` at ``x_new``; on a
+    status other than ``OK`` the other values are undefined and nothing was changed.
     """
 
     def __init__(self, model, poles: np.ndarray, residues: np.ndarray):

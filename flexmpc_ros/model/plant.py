@@ -8,10 +8,9 @@ state and never applies more than ``tau_max_nm``.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, replace
 
 import numpy as np
-
-from dataclasses import dataclass, replace
 
 from flexmpc_ros.model.charts import ChartSwitch, chart_map
 from flexmpc_ros.model.erls import VIBRATION_OUTPUTS, ErlsModel
@@ -30,6 +29,22 @@ class ChartSwitchRecord:
     target: str
     energy_source_j: float
     energy_target_j: float
+
+
+@dataclass(frozen=True)
+class PlantSnapshot:
+    """The plant's true state at one instant with what describes it: the chart's model and
+    the outputs ``[q_encoder, u10_local, u9_local, u10_erls, u10_chord]`` (the layout of
+    :data:`OUTPUTS`)."""
+
+    x: np.ndarray
+    model: ErlsModel
+    chart: str
+    outputs: np.ndarray
+
+
+#: The entries of :attr:`PlantSnapshot.outputs` (and of the compiled step's outputs).
+OUTPUTS = ("q", "u10_local", "u9_local", "u10_erls", "u10_chord")
 
 
 class PlantFault(RuntimeError):
@@ -255,6 +270,12 @@ class PlantEmulator:
         self.integrator.set_history((x_new[:dst.ndof] - v_prev) / dt_s)
         self.x = x_new
         self.n_chart_switches += 1
+
+    def snapshot(self) -> PlantSnapshot:
+        """The true state now, with its chart and outputs (for records and analysis)."""
+        if self._y_true_of is not self.x:
+            self._set_true_outputs(self._outputs_of(self.x))
+        return PlantSnapshot(self.x, self.model, self.chart, self._y_all)
 
     def plant_state_names(self) -> tuple[str, ...]:
         """Names of the generalized coordinates: ``q`` then the elastic ones."""

@@ -2,10 +2,12 @@
 the ROS 2 nodes, so both write the same messages).
 
 Joint naming: ``q`` is always the crank angle at the motor (what the encoder reads, the paper's
-q); ``q_erls`` is the ERLS generalized coordinate (the crank's chord angle with the default
-``erls_zeroed='B_y'``, identical to ``q`` with ``'A_rotation'``); the elastic coordinates keep
-the model's names (``u1``, ``u3`` ... ``uA``); ``u9_local`` / ``u10_local`` are the follower
-mid-span displacements in the follower's frame.
+q); ``q_erls`` is the ERLS generalized coordinate of the chart in use (``erls_chart``, an index
+into :data:`flexmpc_ros.params.ERLS_CHOICES`: the crank's chord angle with ``B_y`` or ``B_x``,
+identical to ``q`` with ``A_rotation``); the elastic coordinates keep the mesh's names (``u1`` ...
+``uA``, the chart's zeroed one 0); ``u9_local`` / ``u10_local`` are the follower mid-span
+displacements in the chart's follower frame, ``u10_erls`` / ``u10_chord`` the two vibration
+outputs (docs/model.md).
 """
 from __future__ import annotations
 
@@ -13,11 +15,12 @@ import math
 
 import numpy as np
 
+from flexmpc_ros.params import ERLS_CHOICES
 from flexmpc_ros.recording import messages, topics
 
 
 def measurement(stamp_ns: int, y) -> dict:
-    """``/flexmpc/measurement``: position ``[q, u10_local]``."""
+    """``/flexmpc/measurement``: position ``[q, u10_erls, u10_chord]``."""
     return messages.joint_state(stamp_ns, topics.MEASUREMENT_NAMES, position=y)
 
 
@@ -32,46 +35,61 @@ def reference(stamp_ns: int, q_ref_rad: float) -> dict:
 
 
 def plant_state_names(model) -> tuple[str, ...]:
-    """Joint names of ``/flexmpc/plant_state`` for an :class:`ErlsModel` (the last one is the
-    applied command, :data:`flexmpc_ros.recording.topics.COMMAND_JOINT`)."""
-    return (("q", "q_erls") + tuple(model.mesh.names) + ("u9_local", "u10_local")
-            + (topics.COMMAND_JOINT,))
+    """Joint names of ``/flexmpc/plant_state`` for an :class:`ErlsModel`'s mesh: the encoder
+    angle, the ERLS angle, every elastic coordinate of the mesh (the chart's zeroed one is 0),
+    the mid-span outputs, the chart in use, and the applied command
+    (:data:`flexmpc_ros.recording.topics.COMMAND_JOINT`)."""
+    return (("q", "q_erls") + tuple(model.mesh.canonical_names) + topics.PLANT_OUTPUT_NAMES
+            + (topics.CHART_JOINT, topics.COMMAND_JOINT))
 
 
 class PlantStateLayout:
-    """Where each entry of ``/flexmpc/plant_state`` comes from in the plant's state ``x``.
+    """Where each entry of ``/flexmpc/plant_state`` comes from in a plant snapshot.
 
-    Index arrays computed once, so that a 1 kHz publisher builds the arrays with a gather
-    instead of per-entry Python.
+    Index arrays are computed once per chart, so that a 1 kHz publisher builds the arrays with
+    a gather instead of per-entry Python.
     """
 
     def __init__(self, model):
-        n = model.n_elastic
-        self.model = model
         self.names = plant_state_names(model)
-        self._pos = np.r_[2 * n + 1, 2 * n + 1, n + 1:2 * n + 1]     # q, q, u
-        self._vel = np.r_[n, n, 0:n]                                 # dq, dq, du
-        iua = model.i_uA
-        self._ua = None if iua is None else (n + 1 + iua, iua)       # uA and its rate
-        self._size = n + 5
+        self._nf = model.n_full
+        self._size = len(self.names)
+        self._charts: dict[str, tuple] = {}
 
-    def arrays(self, x, tau_applied_nm: float, midspan_local=None, age_s: float = math.nan,
+    def _indices(self, model):
+        key = model.params.erls_zeroed
+        if key not in self._charts:
+            if model.n_full != self._nf:
+                raise ValueError("the snapshot's mesh differs from the layout's")
+            n = model.n_elastic
+            slots = 2 + model.mesh.canonical_order[:n]        # where each free coordinate goes
+            iua = model.i_uA
+            self._charts[key] = (slots, n, None if iua is None else (n + 1 + iua, iua),
+                                 float(ERLS_CHOICES.index(key)))
+        return self._charts[key]
+
+    def arrays(self, snap, tau_applied_nm: float, age_s: float = math.nan,
                latency_s: float = math.nan, applied: bool = True):
-        """``(position, velocity, effort)`` at ``x``; ``midspan_local`` = ``(u9_local,
-        u10_local)`` if the caller has them (else computed from ``x``); ``age_s`` and
-        ``latency_s`` of the applied command (NaN: none applied yet, or not measured).
-        ``applied=False``: no period follows this state (the end of a run), the command joint
-        is all NaN."""
-        pos = np.empty(self._size)
+        """``(position, velocity, effort)`` of the snapshot ``snap``
+        (:class:`flexmpc_ros.model.plant.PlantSnapshot`); ``age_s`` and ``latency_s`` of the
+        applied command (NaN: none applied yet, or not measured). ``applied=False``: no period
+        follows this state (the end of a run), the command joint is all NaN."""
+        slots, n, ua, chart = self._indices(snap.model)
+        x = snap.x
+        pos = np.zeros(self._size)
         vel = np.zeros(self._size)
         eff = np.zeros(self._size)
-        k = self._size - 3
-        pos[:k] = x[self._pos]
-        vel[:k] = x[self._vel]
-        if self._ua is not None:
-            pos[0] += x[self._ua[0]]
-            vel[0] += x[self._ua[1]]
-        pos[k:k + 2] = self.model.midspan_local(x) if midspan_local is None else midspan_local
+        pos[0] = pos[1] = x[2 * n + 1]
+        vel[0] = vel[1] = x[n]
+        pos[slots] = x[n + 1:2 * n + 1]
+        vel[slots] = x[:n]
+        if ua is not None:
+            pos[0] += x[ua[0]]
+            vel[0] += x[ua[1]]
+        k = 2 + self._nf
+        y = snap.outputs                       # [q, u10_local, u9_local, u10_erls, u10_chord]
+        pos[k], pos[k + 1], pos[k + 2], pos[k + 3] = y[2], y[1], y[3], y[4]
+        pos[k + 4] = chart
         pos[-1] = age_s
         vel[-1] = latency_s
         eff[0] = eff[-1] = tau_applied_nm
@@ -80,13 +98,13 @@ class PlantStateLayout:
         return pos, vel, eff
 
 
-def plant_state(stamp_ns: int, model, x, tau_applied_nm: float, layout=None,
+def plant_state(stamp_ns: int, snap, tau_applied_nm: float, layout=None,
                 age_s: float = math.nan, applied: bool = True) -> dict:
-    """``/flexmpc/plant_state``: the true state ``x`` of the plant model at ``stamp_ns``, with
-    the torque applied from that instant as the effort of ``q``, and the applied command
+    """``/flexmpc/plant_state``: the true state of the plant snapshot ``snap`` at ``stamp_ns``,
+    with the torque applied from that instant as the effort of ``q``, and the applied command
     (``age_s`` of the measurement it answers) as the ``crank_command`` joint."""
-    layout = layout or PlantStateLayout(model)
-    pos, vel, eff = layout.arrays(x, tau_applied_nm, age_s=age_s, applied=applied)
+    layout = layout or PlantStateLayout(snap.model)
+    pos, vel, eff = layout.arrays(snap, tau_applied_nm, age_s=age_s, applied=applied)
     return messages.joint_state(stamp_ns, layout.names, pos, vel, eff)
 
 

@@ -55,21 +55,21 @@ class SimRecorder:
             self._next_diag_s += DIAGNOSTICS_PERIOD_S
             self.bag.write(topics.DIAGNOSTICS, self._diagnostics(ns, blocks, mpc_result), ns)
 
-    def plant(self, t_s: float, x_start, tau_applied: float) -> None:
-        """One plant period that started at ``t_s`` in state ``x_start``."""
+    def plant(self, t_s: float, start, tau_applied: float) -> None:
+        """One plant period that started at ``t_s`` from the snapshot ``start``."""
         ns = _ns(t_s)
         age = t_s - self._last_cmd_stamp_s
         self.bag.write(topics.PLANT_STATE,
-                       content.plant_state(ns, self._model, x_start, tau_applied,
-                                           self._state_layout, age), ns)
+                       content.plant_state(ns, start, tau_applied, self._state_layout, age), ns)
 
-    def finish(self, result) -> None:
-        # the final state (after the last period) completes the plant_state series
-        if result.fault is None:
+    def finish(self, result, final=None) -> None:
+        """Close the recording; ``final``: the plant's snapshot after the last period, which
+        completes the plant_state series (none after a fault)."""
+        if result.fault is None and final is not None:
             ns = _ns(result.t_s[-1])
             self.bag.write(topics.PLANT_STATE,
-                           content.plant_state(ns, self._model, result.x[-1], result.tau_nm[-1],
-                                               self._state_layout, applied=False), ns)
+                           content.plant_state(ns, final, result.tau_nm[-1], self._state_layout,
+                                               applied=False), ns)
         self.bag.close()
 
     def _diagnostics(self, ns: int, blocks, res) -> dict:

@@ -46,21 +46,30 @@ TOPIC_TYPES: dict[str, str] = {
 JOINT_STATE_TOPICS: tuple[str, ...] = tuple(t for t, ty in TOPIC_TYPES.items() if ty == JOINT_STATE)
 
 # ---- joint names used in the JointState messages ------------------------------------------
-MEASUREMENT_NAMES: tuple[str, ...] = ("crank", "follower_midspan")  # position [q, u10_local]
-#: Elastic coordinates of the default model (1/1/2 mesh, ``erls_zeroed='B_y'``: u2 is the zeroed
-#: one, the hub rotation uA is elastic). The recorder and the analysis read names from the
-#: messages; these constants only describe the default (see recording/content.py).
-ELASTIC_NAMES: tuple[str, ...] = ("u1", *(f"u{i}" for i in range(3, 13)), "uA")
+#: position ``[q, u10_erls, u10_chord]``: the encoder angle and the two vibration outputs of the
+#: follower mid-span (docs/model.md); the controllers use one of the two
+MEASUREMENT_NAMES: tuple[str, ...] = ("crank", "follower_midspan", "follower_midspan_chord")
+#: Elastic coordinates of the default mesh (1/1/2) in the mesh's order; in a chart, its zeroed
+#: coordinate (u2 for B_y, u1 for B_x, uA for A_rotation) is 0. The recorder and the analysis
+#: read names from the messages; these constants describe the default (recording/content.py).
+ELASTIC_NAMES: tuple[str, ...] = (*(f"u{i}" for i in range(1, 13)), "uA")
 N_ELASTIC = len(ELASTIC_NAMES)
+#: The follower mid-span's outputs on plant_state: displacements in the chart's follower frame,
+#: then the two vibration outputs.
+PLANT_OUTPUT_NAMES: tuple[str, ...] = ("u9_local", "u10_local", "u10_erls", "u10_chord")
+#: position = index of the ERLS chart in use in ``flexmpc_ros.params.ERLS_CHOICES``
+CHART_JOINT = "erls_chart"
 #: ``q`` is the crank angle at the motor (encoder), ``q_erls`` the ERLS coordinate.
 #: The last joint of plant_state, ``crank_command``, is the command the plant applies from that
 #: tick: position = age of the measurement it answers [s], velocity = its measurement-to-command
 #: latency at the plant [s], effort = the torque applied [N m] (what the earlier
 #: applied_command topic held, one message per tick fewer).
 COMMAND_JOINT = "crank_command"
-PLANT_STATE_NAMES: tuple[str, ...] = ("q", "q_erls", *ELASTIC_NAMES, "u9_local", "u10_local",
-                                      COMMAND_JOINT)
-STATE_ESTIMATE_NAMES: tuple[str, ...] = ("q", "q_erls", *ELASTIC_NAMES)  # + disturbance names
+PLANT_STATE_NAMES: tuple[str, ...] = ("q", "q_erls", *ELASTIC_NAMES, *PLANT_OUTPUT_NAMES,
+                                      CHART_JOINT, COMMAND_JOINT)
+#: the estimate is in the controller's model (B_y, u2 zeroed) + disturbance names
+STATE_ESTIMATE_NAMES: tuple[str, ...] = ("q", "q_erls", "u1",
+                                         *(f"u{i}" for i in range(3, 13)), "uA")
 COMMAND_NAMES: tuple[str, ...] = ("crank",)  # torque_command, reference
 
 # ---- QoS ---------------------------------------------------------------------------------

@@ -65,7 +65,7 @@ from .common import (
     state_from_estimate,
     wall_ns,
 )
-from .params import ConfigParameters, ScenarioParameters
+from .params import NODE_SCALARS, ConfigParameters, ScenarioParameters
 
 SAFE_COMMANDS = ("zero", "hold")
 
@@ -253,8 +253,7 @@ class MpcNode(ControllerBase):
         self.node_params = ConfigParameters(
             self, ControllerNodeConfig, read_only=("mode", "diagnostics_period_s"))
         self.scenario_params = ScenarioParameters(
-            self, "mpc", ("control_dt_s", "q0_rad", "tau_max_nm"), model=True, observer=True,
-            mpc=True)
+            self, "mpc", NODE_SCALARS["controller"], model=True, observer=True, mpc=True)
         self.cfg = self.node_params.config
         self.realtime = self.cfg.mode == "realtime"
         self.scenario = self.scenario_params.scenario

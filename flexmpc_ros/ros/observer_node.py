@@ -60,7 +60,7 @@ from .common import (
     run_node,
     wall_ns,
 )
-from .params import ConfigParameters, ScenarioParameters
+from .params import NODE_SCALARS, ConfigParameters, ScenarioParameters
 
 
 @dataclass(frozen=True)
@@ -123,7 +123,7 @@ class ObserverNode(FlexNode):
         self.node_params = ConfigParameters(
             self, ObserverNodeConfig, read_only=("mode", "diagnostics_period_s"))
         self.scenario_params = ScenarioParameters(
-            self, "mpc", ("control_dt_s", "q0_rad"), model=True, observer=True)
+            self, "mpc", NODE_SCALARS["observer"], model=True, observer=True)
         self.cfg = self.node_params.config
         self.realtime = self.cfg.mode == "realtime"
         scenario = self.scenario_params.scenario
@@ -131,6 +131,7 @@ class ObserverNode(FlexNode):
         self.observer = blocks.observer
         self._x0 = np.array(self.observer.x_hat)            # the prior: rest at q0
         self._i_q = blocks.model_sys.state_index("q")
+        self._rows = [0, scenario.measured_index]      # of the plant's measurement
         self.acquired_q: float | None = None
         self.nominal = ErlsModel(scenario.model)
         self.est_layout = content.StateEstimateLayout(self.nominal, self.observer)
@@ -214,7 +215,7 @@ class ObserverNode(FlexNode):
         except CdrError:
             self.n_refused += 1
             return  # no stamp to answer with
-        if m.names != T.MEASUREMENT_NAMES or m.position.shape[0] != 2:
+        if m.names != T.MEASUREMENT_NAMES or m.position.shape[0] != len(T.MEASUREMENT_NAMES):
             self.n_refused += 1
             return
         self.last_rx = time.monotonic()
@@ -224,7 +225,7 @@ class ObserverNode(FlexNode):
         if last is not None and stamp <= last:
             self.n_dropped += 1
             return
-        y = np.array(m.position, dtype=float)
+        y = np.array(m.position[self._rows], dtype=float)    # [q, the vibration output used]
         tau = float(m.effort[0]) if m.effort.shape[0] == 2 else math.nan
         if self.realtime and (wall_ns() - stamp) * 1e-9 > self.cfg.stale_after_s:
             self.n_stale += 1

@@ -312,12 +312,14 @@ SCENARIO_DOCS: dict[str, dict] = {
                             "min": 0.0, "max": 1e3},
     "noise_q_std_rad": {"doc": "encoder white noise on the measured q", "unit": "rad",
                         "min": 0.0, "max": 1.0},
-    "noise_u10_std_m": {"doc": "white noise on the measured u10_local", "unit": "m",
+    "noise_u10_std_m": {"doc": "white noise on each measured vibration output", "unit": "m",
                         "min": 0.0, "max": 1.0},
     "tau_max_nm": {"doc": "actuator torque limit |tau| <= tau_max (controllers are capped to "
                    "it)", "unit": "N m", "min": 0.0, "max": 1e4},
     "seed": {"doc": "seed of the plant's noise generators", "unit": "", "min": 0,
              "max": 2**31 - 1},
+    "vibration_output": {"doc": "the vibration output the observer and the MPC use: u10_erls "
+                         "(the paper's) or u10_chord (docs/model.md)", "unit": ""},
 }
 
 
@@ -472,8 +474,8 @@ def scenario_parameter_values(scenario, node: str) -> dict[str, Any]:
 NODE_SCALARS: dict[str, tuple[str, ...]] = {
     "plant": ("duration_s", "control_dt_s", "q0_rad", "torque_noise_std_nm", "noise_q_std_rad",
               "noise_u10_std_m", "tau_max_nm", "seed"),
-    "observer": ("control_dt_s", "q0_rad"),
-    "controller": ("control_dt_s", "q0_rad", "tau_max_nm"),
+    "observer": ("control_dt_s", "q0_rad", "vibration_output"),
+    "controller": ("control_dt_s", "q0_rad", "tau_max_nm", "vibration_output"),
     "pid": ("control_dt_s", "tau_max_nm"),
 }
 #: Parameter groups each node declares.

@@ -25,7 +25,7 @@ from ..recording import topics as T
 from .codec import CdrError, JointStateCodec
 from .common import OK, Diagnostics, run_node
 from .controller_node import ControllerBase, ControllerNodeConfig
-from .params import ConfigParameters, ScenarioParameters
+from .params import NODE_SCALARS, ConfigParameters, ScenarioParameters
 
 
 class PidNode(ControllerBase):
@@ -38,7 +38,7 @@ class PidNode(ControllerBase):
         self.node_params = ConfigParameters(
             self, ControllerNodeConfig, read_only=("mode", "diagnostics_period_s"))
         self.scenario_params = ScenarioParameters(
-            self, "pid", ("control_dt_s", "tau_max_nm"), model=False, pid=True)
+            self, "pid", NODE_SCALARS["pid"], model=False, pid=True)
         self.cfg = self.node_params.config
         self.realtime = self.cfg.mode == "realtime"
         self.scenario = self.scenario_params.scenario
@@ -67,7 +67,7 @@ class PidNode(ControllerBase):
             self.n_invalid += 1
             return
         stamp = m.stamp_ns
-        if m.names != T.MEASUREMENT_NAMES or m.position.shape[0] != 2:
+        if m.names != T.MEASUREMENT_NAMES or m.position.shape[0] != len(T.MEASUREMENT_NAMES):
             self.n_invalid += 1
             return self._send_safe(stamp)
         if self._is_stale(stamp):

@@ -83,7 +83,7 @@ from .common import (
     run_node,
     wall_ns,
 )
-from .params import ConfigParameters, ScenarioParameters
+from .params import NODE_SCALARS, ConfigParameters, ScenarioParameters
 
 START_MODES = ("auto", "trigger")
 MISSING_POLICIES = ("zero", "hold")
@@ -173,9 +173,7 @@ class PlantNode(FlexNode):
             self, PlantNodeConfig,
             read_only=("mode", "start", "diagnostics_period_s", "integrator"))
         self.scenario_params = ScenarioParameters(
-            self, "none", ("duration_s", "control_dt_s", "q0_rad", "torque_noise_std_nm",
-                           "noise_q_std_rad", "noise_u10_std_m", "tau_max_nm", "seed"),
-            model=True, perturb=True)
+            self, "none", NODE_SCALARS["plant"], model=True, perturb=True)
         cfg = self.node_params.config
         self.cfg = cfg
         self.scenario = self.scenario_params.scenario
@@ -367,7 +365,7 @@ class PlantNode(FlexNode):
             if fault in ("nan_q", "nan_both"):
                 y[0] = math.nan
             if fault in ("nan_u10", "nan_both"):
-                y[1] = math.nan
+                y[1:] = math.nan
         # effort: the torque in force at the crank now (the held command or the watchdog's),
         # none at the follower; the controller's move limit acts on it (controller_node)
         self.pub_meas.publish(self.meas_codec.encode(stamp_ns, y, None, (self.u, 0.0)))
@@ -381,21 +379,20 @@ class PlantNode(FlexNode):
         sec, nsec = split_stamp(stamp_ns)
         self.pub_clock.publish(CDR_LE + _CLOCK.pack(sec, nsec))
 
-    def _publish_state(self, stamp_ns: int, x, tau_applied: float, midspan=None,
+    def _publish_state(self, stamp_ns: int, snap, tau_applied: float,
                        age_s: float = math.nan, latency_s: float = math.nan,
                        applied: bool = True) -> None:
-        """The state at the tick ``stamp_ns`` and the command applied from it (its age and,
-        in realtime, its latency at the plant); ``applied=False`` for the final state."""
-        pos, vel, eff = self.state_layout.arrays(x, tau_applied, midspan, age_s, latency_s,
-                                                 applied)
+        """The plant snapshot at the tick ``stamp_ns`` and the command applied from it (its
+        age and, in realtime, its latency at the plant); ``applied=False`` for the final
+        state."""
+        pos, vel, eff = self.state_layout.arrays(snap, tau_applied, age_s, latency_s, applied)
         self.pub_state.publish(self.state_codec.encode(stamp_ns, pos, vel, eff))
 
     def _step(self) -> tuple[np.ndarray, float] | None:
         """One plant period with the held command; None after a plant fault."""
         from ..model.plant import PlantFault
 
-        x_start = self.plant.x
-        self._midspan_start = self.plant.midspan_local()
+        start = self.plant.snapshot()
         try:
             self.plant.step(self.u, self.dt_s)
         except PlantFault as exc:
@@ -403,7 +400,7 @@ class PlantNode(FlexNode):
             self.get_logger().error(f"plant fault: {exc}")
             return None
         self.last_tau_applied = self.plant.last_tau_applied_nm
-        return x_start, self.last_tau_applied
+        return start, self.last_tau_applied
 
     def _step_and_publish(self, stamp_ns: int) -> None:
         """Lockstep: integrate tick ``self.i`` and publish its state and applied torque."""
@@ -411,7 +408,7 @@ class PlantNode(FlexNode):
         if out is None:
             self._finish()
             return
-        x_start, tau = out
+        start, tau = out
         age = stamp_ns * 1e-9 - self.last_cmd_stamp_s
         tick = self.i
         self.i += 1
@@ -422,14 +419,14 @@ class PlantNode(FlexNode):
             self._publish_clock(t_next)
             if self.i % self.kc == 0:
                 self._publish_measurement(t_next, self.i)
-        self._publish_state(tick * self.dt_ns, x_start, tau, self._midspan_start, age)
+        self._publish_state(tick * self.dt_ns, start, tau, age)
 
     def _advance_lockstep(self) -> None:
         """Step through the ticks that need no command, up to the next control instant."""
         while self.state == "running":
             if self.i >= self.n_ticks:
-                self._publish_state(self.i * self.dt_ns, self.plant.x, self.last_tau_applied,
-                                    applied=False)
+                self._publish_state(self.i * self.dt_ns, self.plant.snapshot(),
+                                    self.last_tau_applied, applied=False)
                 self._finish()
                 return
             stamp = self.i * self.dt_ns
@@ -478,10 +475,10 @@ class PlantNode(FlexNode):
         if out is None:
             self._finish()
             return
-        x_start, tau = out
+        start, tau = out
         self.i += 1
         self.rate.tick(now)
-        self._publish_state(stamp, x_start, tau, self._midspan_start, age,
+        self._publish_state(stamp, start, tau, age,
                             self.cmd_latency_s if self.cmd_tick is not None else math.nan)
         if self.i >= self.n_ticks:
             # no extra final state here: its stamp would be no tick's, and a recording's

@@ -235,7 +235,7 @@ class SimResult:
     u10_erls_m: np.ndarray     # true mid-span deflection, the paper's quantity
     u10_chord_m: np.ndarray    # true mid-span deflection from the follower's chord
     tau_nm: np.ndarray         # (N+1,) torque applied over [t_k, t_k+1) (last entry repeats)
-    x: np.ndarray              # (N+1, nstates) true state
+    x: np.ndarray              # (N+1, nstates) true state, in the chart of ``charts[k]``
     t_ctrl_s: np.ndarray       # (K,) control instants
     y_meas: np.ndarray         # (K, 3) measurements [q, u10_erls, u10_chord]
     tau_cmd_nm: np.ndarray     # (K,) commands
@@ -246,6 +246,8 @@ class SimResult:
     n_fallbacks: int = 0
     fault: str | None = None
     metrics: dict = field(default_factory=dict)
+    outputs: np.ndarray | None = None   # (N+1, 5) PlantSnapshot.outputs of every sample
+    charts: list = field(default_factory=list)   # the ERLS chart of each sample
 
     def summary(self) -> dict:
         out = dict(self.metrics)
@@ -304,8 +306,11 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
     K = (N + kc - 1) // kc
     q_ref = scenario.q_ref_rad
     xs = np.full((N + 1, plant.nstates), np.nan)
+    outs = np.full((N + 1, 5), np.nan)        # PlantSnapshot.outputs of every sample
+    charts = [plant.chart]
     taus = np.zeros(N + 1)
-    xs[0] = plant.x
+    snap = plant.snapshot()
+    xs[0], outs[0] = snap.x, snap.outputs
     t_ctrl = np.zeros(K)
     y_meas = np.zeros((K, 3))
     cmds = np.zeros(K)
@@ -334,7 +339,7 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
                 status.append(res.status)
             if recorder is not None:
                 recorder.control(plant.t_s, y, u, blocks, loop.last_mpc)
-        x_start = plant.x
+        start = snap
         try:
             plant.step(u, PLANT_DT_S)
         except PlantFault as exc:
@@ -342,28 +347,24 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
             n_done = i
             break
         taus[i] = plant.last_tau_applied_nm
-        xs[i + 1] = plant.x
+        snap = plant.snapshot()
+        xs[i + 1], outs[i + 1] = snap.x, snap.outputs
+        charts.append(snap.chart)
         if recorder is not None:
-            recorder.plant(i * PLANT_DT_S, x_start, taus[i])
+            recorder.plant(i * PLANT_DT_S, start, taus[i])
     taus[n_done] = taus[n_done - 1] if n_done > 0 else 0.0
     t = np.arange(N + 1) * PLANT_DT_S
-    model = plant.model
-    valid = np.all(np.isfinite(xs), axis=1)
-    q = np.full(N + 1, np.nan)
-    u10 = np.full(N + 1, np.nan)
-    chord = np.full(N + 1, np.nan)
-    for j in np.flatnonzero(valid):
-        q[j], u10[j], chord[j] = model.outputs(xs[j])
+    q, u10, chord = outs[:, 0], outs[:, 3], outs[:, 4]
     result = SimResult(
         scenario, t, q, u10, chord, taus, xs, t_ctrl, y_meas, cmds, xh, status, its, solve_t,
-        blocks.mpc.n_fallbacks if blocks.mpc else 0, fault,
+        blocks.mpc.n_fallbacks if blocks.mpc else 0, fault, outputs=outs, charts=charts,
     )
     result.metrics = compute_metrics(t, q, u10, taus, q_ref, 0.0)
     result.metrics.update(chord_metrics(t, q, chord, taus, q_ref, 0.0))
     if fault is not None:
         result.metrics["stable"] = False
     if recorder is not None:
-        recorder.finish(result)
+        recorder.finish(result, snap)
     return result
 
 

@@ -293,7 +293,8 @@ def _escape(label: str) -> str:
     return str(label).replace("|", "\\|")
 
 
-def format_table(rows: list[tuple[str, dict]], paper: dict | None = None) -> str:
+def format_table(rows: list[tuple[str, dict]], paper: dict | None = None,
+                 block: str = "erls") -> str:
     """Markdown table of several runs in the layout of the paper's Table 2.
 
     Parameters
@@ -306,24 +307,46 @@ def format_table(rows: list[tuple[str, dict]], paper: dict | None = None) -> str
         whose label is a key of ``paper`` is followed by a row ``"<label> (paper)"`` with those
         figures; figures the paper does not give print ``-``.
 
+    block : {"erls", "chord"}
+        ``"erls"``: the metrics as they are (on u10_erls, the paper's quantity); ``"chord"``:
+        the :data:`CHORD_KEYS` columns from the ``chord_*`` figures, without the paper's rows.
+
     Returns
     -------
     str
         The table, one line per row, ending with a newline. ``None`` settling times print as
         ``not settled``, other ``None`` figures as ``n/a``.
     """
-    header = ["controller"] + [title for _, title, _ in TABLE_COLUMNS]
+    if block not in ("erls", "chord"):
+        raise ValueError(f"block must be 'erls' or 'chord', got {block!r}")
+    columns = TABLE_COLUMNS if block == "erls" else tuple(
+        c for c in TABLE_COLUMNS if c[0] in CHORD_KEYS)
+    header = ["controller"] + [title for _, title, _ in columns]
     lines = [
         "| " + " | ".join(header) + " |",
-        "|" + "|".join(["---"] + ["---:"] * len(TABLE_COLUMNS)) + "|",
+        "|" + "|".join(["---"] + ["---:"] * len(columns)) + "|",
     ]
+    if block == "chord":
+        paper = None
     for label, metrics in rows:
         if not isinstance(metrics, dict):
             raise ValueError(f"metrics of row {label!r} must be a dict, got {type(metrics)}")
+        if block == "chord":
+            metrics = chord_view(metrics)
         entries = [(str(label), metrics)]
         if paper is not None and label in paper:
             entries.append((f"{label} (paper)", paper[label]))
         for name, m in entries:
-            cells = [_escape(name)] + [_cell(m, key, fmt) for key, _, fmt in TABLE_COLUMNS]
+            cells = [_escape(name)] + [_cell(m, key, fmt) for key, _, fmt in columns]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def format_tables(rows: list[tuple[str, dict]], paper: dict | None = None) -> str:
+    """Table 2 on ``u10_erls`` (with the paper's rows), then, if any row has them, the chord
+    block on ``u10_chord``; each under a one-line heading."""
+    out = "On u10_erls (the paper's quantity):\n\n" + format_table(rows, paper)
+    if any(chord_view(m) for _, m in rows if isinstance(m, dict)):
+        out += "\nOn u10_chord (deflection from the follower's chord):\n\n" + format_table(
+            rows, block="chord")
+    return out
