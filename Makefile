@@ -7,10 +7,17 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo test test-faults fault-study lint venv clean
 
-$(STAMP): pyproject.toml
+# the editable install has no data files: `ament register` writes the ament index entry,
+# share/flexmpc_ros and the lib/flexmpc_ros launchers into .venv (flexmpc_ros/ros/ament.py)
+$(STAMP): pyproject.toml setup.py package.xml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/python -m flexmpc_ros.ros.ament register $(VENV) > /dev/null
+	grep -q AMENT_PREFIX_PATH $(BIN)/activate || printf '%s\n' \
+		'# flexmpc_ros: the ROS 2 packages of this environment, for ros2 run / ros2 pkg' \
+		'export AMENT_PREFIX_PATH="$$VIRTUAL_ENV$${AMENT_PREFIX_PATH:+:$$AMENT_PREFIX_PATH}"' \
+		>> $(BIN)/activate
 	touch $(STAMP)
 
 venv: $(STAMP)
