@@ -62,11 +62,11 @@
     observer.torque_noise_std_nm: 0.2
     observer.state_noise_scale: 1.0
     observer.convergence_radius: 1.0
-    observer.q_noise_std_rad: 1e-05
-    observer.u10_noise_std_m: 1e-06
+    observer.q_noise_std_rad: 1.0e-05
+    observer.u10_noise_std_m: 1.0e-06
     observer.disturbance: "none"
-    observer.output_disturbance_std_q_rad: 1e-06
-    observer.output_disturbance_std_u10_m: 1e-07
+    observer.output_disturbance_std_q_rad: 1.0e-06
+    observer.output_disturbance_std_u10_m: 1.0e-07
     observer.input_disturbance_std_nm: 0.01
     use_sim_time: true
 /**/controller:
@@ -93,11 +93,11 @@
     observer.torque_noise_std_nm: 0.2
     observer.state_noise_scale: 1.0
     observer.convergence_radius: 1.0
-    observer.q_noise_std_rad: 1e-05
-    observer.u10_noise_std_m: 1e-06
+    observer.q_noise_std_rad: 1.0e-05
+    observer.u10_noise_std_m: 1.0e-06
     observer.disturbance: "none"
-    observer.output_disturbance_std_q_rad: 1e-06
-    observer.output_disturbance_std_u10_m: 1e-07
+    observer.output_disturbance_std_q_rad: 1.0e-06
+    observer.output_disturbance_std_u10_m: 1.0e-07
     observer.input_disturbance_std_nm: 0.01
     mpc.hp: 55
     mpc.hc: 5
@@ -117,7 +117,7 @@
     mpc.soft_stride: 1
     mpc.delay_steps: 0
     mpc.max_consecutive_failures: 10
-    mpc.eps_abs: 1e-05
+    mpc.eps_abs: 1.0e-05
     mpc.eps_rel: 0.0001
     mpc.max_iter: 400
     mpc.time_limit_s: 0.0

@@ -158,19 +158,21 @@ def test_executables_are_the_console_scripts_and_have_launchers():
 
 
 def test_default_params_file_gives_every_node_declared_parameters_of_their_types():
-    from rclpy.parameter import Parameter, parameter_dict_from_yaml_file
+    # YAML 1.1 scalars as rcl's parser types them (a float needs a dot: 1.0e-05, not 1e-05)
+    import yaml
 
-    kinds = {Parameter.Type.BOOL: "bool", Parameter.Type.INTEGER: "int",
-             Parameter.Type.DOUBLE: "float", Parameter.Type.STRING: "str"}
+    kinds = {bool: "bool", int: "int", float: "float", str: "str"}
+    doc = yaml.safe_load((ROOT / "config" / "params.yaml").read_text())
+    assert sorted(doc) == sorted(f"/**/{n}" for n in L.NODES)
     for node in L.NODES:
-        got = parameter_dict_from_yaml_file(str(ROOT / "config" / "params.yaml"),
-                                            target_nodes=[f"/**/{node}"])
+        got = doc[f"/**/{node}"]["ros__parameters"]
         declared = L.declared_parameters(node) | {"use_sim_time": "bool"}
-        assert got, node
-        for name, p in got.items():
+        for name, v in got.items():
             assert name in declared, f"{node}: {name} is not a parameter of the node"
-            t = Parameter.Type(p.value.type)
-            assert kinds[t] == declared[name], f"{node}.{name}: {kinds[t]}, not {declared[name]}"
+            assert kinds[type(v)] == declared[name], (
+                f"{node}.{name}: {v!r} is {kinds[type(v)]}, not {declared[name]}")
+    assert doc["/**/recorder"]["ros__parameters"]["path"] == ament.DEFAULT_BAG
+    assert "start" not in doc["/**/plant"]["ros__parameters"]  # auto: no trigger needed
 
 
 def test_package_xml_lists_what_the_code_imports():

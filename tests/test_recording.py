@@ -76,11 +76,13 @@ def test_diagnostic_array_dependencies_sorted_and_each_once():
 
 
 def test_definitions_parse_with_mcap_ros2_and_type_hashes():
-    from mcap_ros2._dynamic import generate_dynamic
+    from mcap.records import Schema
 
     for ty in TYPES:
-        decoders = generate_dynamic(ty, message_definition(ty))
-        assert ty in decoders
+        schema = Schema(id=1, name=ty, encoding="ros2msg",
+                        data=message_definition(ty).encode())
+        assert DecoderFactory().decoder_for("cdr", schema) is not None
+    for ty in TYPES:
         h = type_hash(ty)
         assert h.startswith("RIHS01_") and len(h) == len("RIHS01_") + 64
     # the hash is the one rosidl wrote for the type itself (not a dependency's)
@@ -102,24 +104,45 @@ def test_bad_type_names_are_refused():
 # CDR bytes against rclpy
 # ---------------------------------------------------------------------------------------------
 def _padding_mask(ty: str, msg: dict, monkeypatch) -> np.ndarray:
-    """Positions of alignment padding, found with mcap_ros2's writer padding with 0xAA."""
-    from mcap_ros2 import _cdr
+    """Positions of alignment padding: the bytes that change when the encoder pads with 0xAA."""
+    zero = cdr.encode(ty, msg)
 
-    enc = cdr.dynamic_encoder(ty)
-    zero = enc(msg)
-    orig = _cdr.CdrWriter._align
-
-    def align_aa(self, size):
-        pad = (size - (self.offset - 4) % size) % size
+    def align_aa(self, n):
+        pad = (-(len(self.b) - 4)) % n
         if pad:
-            self.output.write(b"\xaa" * pad)
-            self.offset += pad
+            self.b += b"\xaa" * pad
 
-    monkeypatch.setattr(_cdr.CdrWriter, "_align", align_aa)
-    marked = enc(msg)
-    monkeypatch.setattr(_cdr.CdrWriter, "_align", orig)
+    cdr._string_seq_block.cache_clear()  # cached blocks hold their own padding
+    monkeypatch.setattr(cdr._Writer, "align", align_aa)
+    marked = cdr.encode(ty, msg)
+    monkeypatch.undo()
+    cdr._string_seq_block.cache_clear()
     assert len(zero) == len(marked)
     return np.frombuffer(zero, np.uint8) != np.frombuffer(marked, np.uint8)
+
+
+def _rosbags_typestore():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _rosbags_msg(ts, ty: str, d):
+    """A message dict as the ``rosbags`` message object of type ``ty`` (its field definitions)."""
+    from rosbags.interfaces import Nodetype
+
+    def value(node, spec, v):
+        if node == Nodetype.NAME:
+            return _rosbags_msg(ts, spec, v)
+        if node == Nodetype.BASE:
+            return v
+        (sub_node, sub_spec), _size = spec
+        if sub_node == Nodetype.BASE and sub_spec[0] not in ("string", "wstring"):
+            return np.asarray(v, dtype=sub_spec[0] if sub_spec[0] != "byte" else "uint8")
+        return [value(sub_node, sub_spec, x) for x in v]
+
+    _consts, fields = ts.fielddefs[ty]
+    return ts.types[ty](**{name: value(node, spec, d[name]) for name, (node, spec) in fields})
 
 
 def _listify(msg):
@@ -200,8 +223,9 @@ def test_cdr_equals_rclpy_serialize_message(ty, msg, to_rclpy, monkeypatch):
     from rclpy.serialization import deserialize_message, serialize_message
 
     ours = cdr.encode(ty, msg)
-    # bit-identical to mcap_ros2's generic serializer (which zeroes its padding too)
-    assert ours == cdr.dynamic_encoder(ty)(_listify(msg))
+    # bit-identical to rosbags' serializer (which zeroes its padding too)
+    ts = _rosbags_typestore()
+    assert ours == bytes(ts.serialize_cdr(_rosbags_msg(ts, ty, msg), ty))
     ref_msg = to_rclpy(msg)
     theirs = serialize_message(ref_msg)
     # Fast CDR may end its buffer with spare bytes and leaves padding uninitialized: compare
@@ -224,13 +248,9 @@ def test_cdr_equals_rclpy_serialize_message(ty, msg, to_rclpy, monkeypatch):
         assert back == ref_msg
 
 
-def test_dynamic_fallback_for_other_types():
-    from geometry_msgs.msg import Vector3
-    from rclpy.serialization import deserialize_message, serialize_message
-
-    ours = cdr.encode("geometry_msgs/msg/Vector3", {"x": 1.0, "y": -2.0, "z": 3.5})
-    assert ours[: len(ours)] == serialize_message(Vector3(x=1.0, y=-2.0, z=3.5))[: len(ours)]
-    assert deserialize_message(ours, Vector3) == Vector3(x=1.0, y=-2.0, z=3.5)
+def test_encode_refuses_types_it_has_no_encoder_for():
+    with pytest.raises(ValueError, match="no CDR encoder for geometry_msgs/msg/Vector3"):
+        cdr.encode("geometry_msgs/msg/Vector3", {"x": 1.0, "y": -2.0, "z": 3.5})
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,12 +1,14 @@
 """CDR (XCDR1, little endian) serialization of ROS 2 messages without rclpy.
 
-Fast hand-written encoders cover the three types the project records (``sensor_msgs/JointState``,
-``diagnostic_msgs/DiagnosticArray``, ``rosgraph_msgs/Clock``); any other type goes through
-``mcap_ros2``'s dynamic serializer driven by the installed ``.msg`` definition.
+Hand-written encoders for the three types the project records (``sensor_msgs/JointState``,
+``diagnostic_msgs/DiagnosticArray``, ``rosgraph_msgs/Clock``). Messages of other types reach a
+recording already serialized (:meth:`flexmpc_ros.recording.bag.BagWriter.write_raw`, e.g. a
+replay's raw messages). tests/test_recording.py checks the bytes against rclpy and against
+``rosbags``' serializer.
 
 The bytes equal ``rclpy.serialization.serialize_message`` of the same message in every data
 byte. Two differences are inherent to rclpy/Fast CDR, not to the encoding: Fast CDR leaves
-alignment padding bytes uninitialized (here they are zero, as in ``mcap_ros2``), and rclpy's
+alignment padding bytes uninitialized (here they are zero, as in ``rosbags``), and rclpy's
 buffer may end with a few spare bytes past the data (its size estimate is conservative). Both are
 ignored by every CDR reader.
 
@@ -142,31 +144,22 @@ FAST_ENCODERS = {
 }
 
 
-@functools.lru_cache(maxsize=None)
-def dynamic_encoder(type_name: str):
-    """``mcap_ros2``'s dynamic CDR encoder for ``type_name`` built from its installed definition."""
-    from mcap_ros2._dynamic import serialize_dynamic
-
-    from .msgdefs import message_definition, normalize_type_name
-
-    full = normalize_type_name(type_name)
-    encoders = serialize_dynamic(full, message_definition(full))
-    return encoders[full]
-
-
 def encode(type_name: str, msg) -> bytes:
     """CDR bytes of ``msg`` (a dict with the message's fields, or a message object).
 
     Raises
     ------
     ValueError
-        If ``type_name`` is not a ROS type name; FileNotFoundError if its definition is not
-        installed.
+        If ``type_name`` is not a ROS type name, or not one of :data:`FAST_ENCODERS` (write
+        other types' serialized bytes with ``BagWriter.write_raw``).
     """
     from .msgdefs import normalize_type_name
 
     full = normalize_type_name(type_name)
-    fast = FAST_ENCODERS.get(full)
-    if fast is not None:
-        return fast(msg)
-    return dynamic_encoder(full)(msg)
+    enc = FAST_ENCODERS.get(full)
+    if enc is None:
+        raise ValueError(
+            f"no CDR encoder for {full}: the recorded types are {sorted(FAST_ENCODERS)}; "
+            "write serialized messages of other types with BagWriter.write_raw"
+        )
+    return enc(msg)

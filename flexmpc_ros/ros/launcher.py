@@ -330,7 +330,11 @@ def yaml_value(v: Any) -> str:
             return ".nan"
         if math.isinf(v):
             return ".inf" if v > 0 else "-.inf"
-        return repr(v)
+        text = repr(v)
+        mantissa, e, exponent = text.partition("e")
+        # YAML 1.1 (PyYAML, rclpy's parameter_dict_from_yaml_file) reads 1e-05 as a string:
+        # its floats have a dot in the mantissa
+        return f"{mantissa}.0e{exponent}" if e and "." not in mantissa else text
     if isinstance(v, str):
         return json.dumps(v)
     raise TypeError(f"cannot write a parameter of type {type(v).__name__}")
