@@ -14,11 +14,11 @@ import signal
 import subprocess
 import sys
 import time
-import tomllib
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
+import tomllib
 
 from flexmpc_ros.ros import ament
 from flexmpc_ros.ros import launcher as L
