@@ -342,7 +342,7 @@ def test_qos_presets_follow_design_table():
 # ---------------------------------------------------------------------------------------------
 def _write_small(path: Path, n: int = 50) -> list[dict]:
     sent = []
-    with BagWriter(path, chunk_size=4096) as bag:
+    with BagWriter(path, chunk_size=4096, time_base="simulated") as bag:
         bag.add_run_metadata({"controller": "mpc", "fc_hz": 1000.0, "perturb": {"L1": 0.8},
                               "seed": np.int64(3)})
         for topic, ty in T.TOPIC_TYPES.items():
@@ -350,7 +350,7 @@ def _write_small(path: Path, n: int = 50) -> list[dict]:
         for k in range(n):
             ns = 1_000_000 * k
             m = M.joint_state(ns, T.MEASUREMENT_NAMES, [0.01 * k, 1e-5 * k])
-            bag.write(T.MEASUREMENT, m, log_time_ns=ns + 250_000)
+            bag.write(T.MEASUREMENT, m, log_time_ns=ns + 250_000, publish_time_ns=ns + 100_000)
             sent.append(m)
         bag.write(T.DIAGNOSTICS, M.diagnostic_array(5, [{"name": "plant", "values": {"a": 1}}]),
                   log_time_ns=6)
@@ -373,12 +373,16 @@ def test_file_layout_as_rosbag2_writes_it(tmp_path):
         assert s.encoding == "ros2msg"
         assert s.data.decode() == message_definition(name)
     chans = {c.topic: c for c in summary.channels.values()}
-    assert set(chans) == set(T.TOPIC_TYPES)
+    # a channel per topic with messages: the registered topics that stayed silent have none
+    assert set(chans) == {T.MEASUREMENT, T.DIAGNOSTICS, T.CLOCK}
     for topic, c in chans.items():
         assert c.message_encoding == "cdr"
         assert c.metadata["offered_qos_profiles"] == qos_to_yaml(T.default_qos(topic))
         assert c.metadata["topic_type_hash"] == type_hash(T.TOPIC_TYPES[topic])
     assert summary.statistics.message_count == 52
+    assert all(c > 0 for c in summary.statistics.channel_message_counts.values())
+    assert not summary.attachment_indexes
+    assert metadata["flexmpc_time"]["time_base"] == "simulated"
     assert summary.chunk_indexes and all(ci.compression == "zstd" for ci in summary.chunk_indexes)
     run_md = metadata[RUN_METADATA_NAME]
     assert {k: json.loads(v) for k, v in run_md.items()} == {
@@ -398,7 +402,7 @@ def test_round_trip_with_official_reader(tmp_path):
     for (topic, log_t, pub_t, _seq, dec), m in zip(got, sent, strict=True):
         assert topic == T.MEASUREMENT
         stamp = M.time_to_ns(m["header"]["stamp"])
-        assert (log_t, pub_t) == (stamp + 250_000, stamp)  # publish_time = header stamp
+        assert (log_t, pub_t) == (stamp + 250_000, stamp + 100_000)
         assert M.time_to_ns(dec.header.stamp) == stamp
         assert list(dec.name) == m["name"]
         np.testing.assert_array_equal(np.asarray(dec.position), m["position"])
@@ -413,7 +417,13 @@ def test_round_trip_with_official_reader(tmp_path):
     assert run.diagnostics[0].statuses[0]["values"] == {"a": "1"}
     assert run.clock_ns.tolist() == [9]
     assert len(run.joint(T.PLANT_STATE)) == 0  # registered, no messages: empty series
-    assert run.topics[T.PLANT_STATE].count == 0
+    assert T.PLANT_STATE not in run.topics
+    assert run.time_base == "simulated"
+    with BagWriter(tmp_path / "c.mcap") as bag:  # publish_time defaults to log_time
+        bag.write(T.MEASUREMENT, sent[3], log_time_ns=7)
+    (m,) = iter_raw_messages(tmp_path / "c.mcap")
+    assert (m.log_time_ns, m.publish_time_ns) == (7, 7)
+    assert read_run(tmp_path / "c.mcap").time_base is None
 
 
 def test_raw_cdr_from_rclpy_round_trip(tmp_path):
@@ -481,6 +491,10 @@ def test_writer_refuses_bad_calls(tmp_path):
         bag.write(T.CLOCK, M.clock(0), log_time_ns=1.5)
     with pytest.raises(ValueError, match="encapsulation"):
         bag.write_raw("/x", b"\x01", 0)
+    with pytest.raises(ValueError, match="publish_time_ns .* is after log_time_ns"):
+        bag.write_raw("/x", b"\x00\x01\x00\x00", 5, 6)
+    with pytest.raises(FileNotFoundError):
+        bag.add_topic("/y", "sensor_msgs/msg/NoSuchType")
     with pytest.raises(ValueError, match="starting with '/'"):
         bag.add_topic("x", T.CLOCK_TYPE)
     with pytest.raises(TypeError, match="str to str"):
@@ -493,6 +507,8 @@ def test_writer_refuses_bad_calls(tmp_path):
         BagWriter(tmp_path / "d.mcap", compression="gzip")
     with pytest.raises(ValueError, match="chunk_size"):
         BagWriter(tmp_path / "d.mcap", chunk_size=0)
+    with pytest.raises(ValueError, match="time_base"):
+        BagWriter(tmp_path / "d.mcap", time_base="sim")
 
 
 def test_reader_errors(tmp_path):
@@ -597,3 +613,89 @@ def test_sigkill_after_flush_keeps_flushed_messages(tmp_path):
     assert q.size >= 2000
     np.testing.assert_array_equal(q, np.arange(q.size))  # a gap-free prefix
     assert run.metadata == {"controller": "mpc"}
+
+
+# ---------------------------------------------------------------------------------------------
+# other tools on our files: pymcap-cli doctor, rosbags
+# ---------------------------------------------------------------------------------------------
+ROOT = Path(__file__).resolve().parents[1]
+COMMITTED_BAGS = sorted((ROOT / "bags").glob("*.mcap"))
+#: doctor findings that are not about a file's content: the files have no attachments
+DOCTOR_NOTES = {"NO_ATTACHMENTS"}
+
+
+def _simulated_recording(path: Path, controller: str = "pid") -> Path:
+    from flexmpc_ros.recording.simrec import SimRecorder
+    from flexmpc_ros.sim.closedloop import Scenario, simulate
+
+    simulate(Scenario(controller=controller, duration_s=0.25), SimRecorder(path))
+    return path
+
+
+def doctor_findings(paths) -> dict[str, list[dict]]:
+    """``pymcap-cli doctor`` of each file (run side by side): its findings as JSON objects."""
+    exe = Path(sys.executable).with_name("pymcap-cli")
+    procs = {str(p): subprocess.Popen([str(exe), "doctor", str(p), "--format", "jsonl"],
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for p in paths}
+    out = {}
+    for p, proc in procs.items():
+        stdout, stderr = proc.communicate(timeout=300)
+        lines = [json.loads(ln) for ln in stdout.splitlines() if ln.startswith("{")]
+        summary = [ln for ln in lines if ln["type"] == "summary"]
+        assert summary and summary[0]["complete"], f"doctor did not finish {p}: {stderr}"
+        out[p] = [ln for ln in lines if ln["type"] == "finding"]
+    return out
+
+
+def test_doctor_finds_nothing_on_the_committed_bags_and_an_inprocess_recording(tmp_path):
+    assert len(COMMITTED_BAGS) == 3
+    files = [*COMMITTED_BAGS, _simulated_recording(tmp_path / "sim.mcap")]
+    for path, findings in doctor_findings(files).items():
+        ours = [f for f in findings if f["code"] not in DOCTOR_NOTES]
+        assert not ours, f"{path}: {ours[:5]}"
+
+
+def test_committed_bags_follow_the_time_conventions():
+    for path in COMMITTED_BAGS:
+        run = read_run(path)
+        assert run.time_base == "simulated", path
+        assert all(info.count > 0 for info in run.topics.values()), path
+        with open(path, "rb") as f:
+            for _schema, channel, msg in make_reader(f).iter_messages():
+                assert msg.publish_time <= msg.log_time, (path, channel.topic)
+        # every stamp is simulated time: within the run, not the wall clock's year
+        end = run.end_time_ns
+        for series in run.joints.values():
+            assert np.all(series.stamp_ns <= end + 10**9), (path, series.topic)
+        assert all(0 <= d.stamp_ns <= end + 10**9 for d in run.diagnostics), path
+
+
+def test_rosbags_reads_what_mcap_reads(tmp_path):
+    """rosbags (its own MCAP reader and CDR deserializer) against mcap + mcap_ros2."""
+    from rosbags.rosbag2 import Reader
+
+    ts = _rosbags_typestore()
+    for path in (_simulated_recording(tmp_path / "mpc.mcap", "mpc"), COMMITTED_BAGS[0]):
+        with open(path, "rb") as f:
+            theirs = [(ch.topic, m.log_time, dec) for _s, ch, m, dec in
+                      make_reader(f, decoder_factories=[DecoderFactory()])
+                      .iter_decoded_messages(log_time_order=False)]
+        with Reader(path) as reader:
+            assert {c.topic: c.msgtype for c in reader.connections} == {
+                t: info.type_name for t, info in read_run(path).topics.items()}
+            ours = [(c.topic, t, ts.deserialize_cdr(raw, c.msgtype))
+                    for c, t, raw in reader.messages()]
+        assert len(ours) == len(theirs) > 0
+        assert sorted((t, lt) for t, lt, _ in ours) == sorted((t, lt) for t, lt, _ in theirs)
+        by_key = {(t, lt, M.time_to_ns(d.header.stamp)): d for t, lt, d in theirs
+                  if t == T.MEASUREMENT}
+        checked = 0
+        for topic, lt, msg in ours:
+            if topic != T.MEASUREMENT:
+                continue
+            ref = by_key[(topic, lt, M.time_to_ns(msg.header.stamp))]
+            assert list(msg.name) == list(ref.name)
+            np.testing.assert_array_equal(msg.position, np.asarray(ref.position))
+            checked += 1
+        assert checked > 0

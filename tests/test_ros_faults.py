@@ -150,16 +150,21 @@ def test_recorder_stop_signal_gives_a_complete_file(graph, tmp_path, sig):
     bag = tmp_path / "rec.mcap"
     rec = graph.start("recorder_node", f"path:={bag}", 'run_metadata:=\'{"mode": "test"}\'')
     n = 1500
+    t_sent_ns = time.time_ns()
     _publish_measurements(graph, rec, n)
     assert graph.stop(rec, sig) == 0, rec.stderr.read().decode()
     run = read_run(bag)
     assert not run.truncated
     m = run.joint(T.MEASUREMENT)
     np.testing.assert_array_equal(m.position[:, 0], np.arange(n))      # nothing lost
-    np.testing.assert_array_equal(m.publish_time_ns, m.stamp_ns)         # source time
-    assert np.all(m.log_time_ns >= m.stamp_ns)                           # receive time (wall)
+    # rosbag2's times on the wall clock: publish_time = the DDS send time (after the start of
+    # the publishing, not the stamps k ms), log_time = the receipt, not before the send
+    assert run.time_base == "wall"
+    assert np.all(m.publish_time_ns >= t_sent_ns) and np.all(m.publish_time_ns <= m.log_time_ns)
+    assert np.all(np.diff(m.publish_time_ns) > 0)                        # one send after another
     assert run.metadata == {"mode": "test"}
-    assert set(run.topics) == set(T.TOPIC_TYPES)                         # all channels listed
+    assert T.MEASUREMENT in run.topics                                   # no empty channels
+    assert all(info.count > 0 for info in run.topics.values())
     last = [s for s in run.diagnostics if any(st["name"] == "recorder" for st in s.statuses)]
     assert last and last[-1].statuses[0]["values"]["messages_lost"] == "0"
 

@@ -74,6 +74,15 @@ def test_lockstep_mpc_topics_and_counts(lockstep_mpc):
     assert counts[T.DIAGNOSTICS] > 0
     assert not run.truncated and run.decode_errors == 0
     assert run.metadata["mode"] == "lockstep" and run.metadata["controller"] == "mpc"
+    # rosbag2's times, all simulated: sent (publish_time) before received (log_time), and
+    # the plant's statuses stamped with simulated time like the data
+    assert run.time_base == "simulated"
+    for js in run.joints.values():
+        assert np.all(js.publish_time_ns <= js.log_time_ns), js.topic
+    t_end = int(round(sc.duration_s * 1e9))
+    assert run.end_time_ns <= t_end
+    plant_diag = [d for d in run.diagnostics if d.statuses[0]["name"] == "plant"]
+    assert plant_diag and all(0 <= d.stamp_ns <= t_end for d in plant_diag)
     # every command answers the measurement with its stamp
     np.testing.assert_array_equal(np.sort(run.joint(T.TORQUE_COMMAND).stamp_ns),
                                   np.sort(run.joint(T.MEASUREMENT).stamp_ns))

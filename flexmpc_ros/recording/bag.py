@@ -5,12 +5,19 @@ A file written by :class:`BagWriter` has what rosbag2's MCAP storage plugin (Jaz
 - header profile ``ros2``; library ``flexmpc_ros/<version>; mcap-python/<version>``;
 - one schema per message type, named ``pkg/msg/Name``, encoding ``ros2msg``, data = the full
   concatenated definition (:func:`flexmpc_ros.recording.msgdefs.message_definition`);
-- one channel per topic, message encoding ``cdr``, metadata ``offered_qos_profiles`` (rosbag2's
-  YAML, :mod:`flexmpc_ros.recording.qos`) and ``topic_type_hash`` (``RIHS01_...``);
-- messages with ``log_time`` = receive time and ``publish_time`` = source (header) time, and a
-  per-channel sequence number starting at 1;
+- one channel per topic that has messages (registered with its schema at the topic's first
+  message: a topic that stayed silent leaves no empty channel), message encoding ``cdr``,
+  metadata ``offered_qos_profiles`` (rosbag2's YAML, :mod:`flexmpc_ros.recording.qos`) and
+  ``topic_type_hash`` (``RIHS01_...``);
+- messages as rosbag2 writes them: ``log_time`` = when the recorder received the message,
+  ``publish_time`` = when it was sent (never after ``log_time``), and a per-channel sequence
+  number starting at 1; header stamps and both times in one time base per recording, named in
+  the metadata record ``flexmpc_time`` (:data:`TIME_BASES`: ``simulated`` for lockstep and
+  in-process runs, ``wall`` for realtime ones);
 - zstd-compressed chunks with message indexes, and the summary section (schemas, channels,
-  statistics, chunk and metadata indexes) written by :meth:`BagWriter.close`.
+  statistics, chunk and metadata indexes) written by :meth:`BagWriter.close`. No attachment
+  index: the file has no attachments, and the ``mcap`` writer's (empty) attachment index group
+  would leave a summary offset pointing at no records.
 
 Not written: rosbag2's own ``rosbag2`` metadata record (``serialized_metadata``). It is optional;
 without it ``ros2 bag info`` builds the bag's metadata from the MCAP summary (and parses the QoS
@@ -33,7 +40,7 @@ import time
 from pathlib import Path
 
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
 
 from .. import __version__
@@ -43,6 +50,15 @@ from .qos import qos_to_yaml
 from .topics import TOPIC_TYPES, default_qos
 
 RUN_METADATA_NAME = "flexmpc_run"
+#: metadata record naming the recording's time base
+TIME_METADATA_NAME = "flexmpc_time"
+#: ``simulated``: the plant's simulated time (lockstep over ROS 2, in-process simulations, t = 0
+#: at the start); ``wall``: the system clock (realtime runs; ns since the Unix epoch)
+TIME_BASES = ("simulated", "wall")
+_TIME_DOCS = {
+    "simulated": "simulated time of the plant [ns from the run's start]",
+    "wall": "system clock [ns since the Unix epoch]",
+}
 LIBRARY = f"flexmpc_ros/{__version__}; {LIBRARY_IDENTIFIER}"
 DEFAULT_CHUNK_SIZE = 768 * 1024  # rosbag2 / mcap C++ default chunk size [bytes]
 _UINT64_MAX = 2**64 - 1
@@ -106,6 +122,9 @@ class BagWriter:
         Also ``os.fsync`` on every flush (survives power loss, not only a killed process).
     library : str
         Library string of the MCAP header.
+    time_base : {"simulated", "wall"} or None
+        The clock of every time in the file, written as metadata ``flexmpc_time`` (``None``:
+        no record, e.g. a copy that carries the source's record over).
 
     Examples
     --------
@@ -123,6 +142,7 @@ class BagWriter:
         flush_interval_s: float | None = None,
         fsync: bool = False,
         library: str = LIBRARY,
+        time_base: str | None = None,
     ) -> None:
         if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive int [bytes], got {chunk_size!r}")
@@ -133,12 +153,15 @@ class BagWriter:
             )
         if flush_interval_s is not None and not (float(flush_interval_s) > 0.0):
             raise ValueError(f"flush_interval_s must be > 0 or None, got {flush_interval_s!r}")
+        if time_base is not None and time_base not in TIME_BASES:
+            raise ValueError(f"time_base must be one of {TIME_BASES} or None, got {time_base!r}")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         try:
             self._writer = McapWriter(
-                self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression]
+                self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression],
+                index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA,
             )
         except Exception:  # e.g. lz4 requested but not installed: leave no empty file behind
             self._file.close()
@@ -149,16 +172,26 @@ class BagWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._topic_types: dict[str, str] = {}
+        self._topic_qos: dict[str, str] = {}
         self._sequence: dict[int, int] = {}
         self._flush_interval_s = None if flush_interval_s is None else float(flush_interval_s)
         self._fsync = bool(fsync)
         self._last_flush = time.monotonic()
         self._closed = False
         self.message_count = 0
+        self.time_base = time_base
+        if time_base is not None:
+            self.add_metadata(TIME_METADATA_NAME, {
+                "time_base": time_base,
+                "log_time": f"receipt by the recorder, {_TIME_DOCS[time_base]}",
+                "publish_time": f"sending by the publisher, {_TIME_DOCS[time_base]}",
+                "header_stamps": _TIME_DOCS[time_base],
+            })
 
     # ---- topics ------------------------------------------------------------------------------
-    def add_topic(self, topic: str, type_name: str, qos=None) -> int:
-        """Register ``topic`` with its type and offered QoS; returns the MCAP channel id.
+    def add_topic(self, topic: str, type_name: str, qos=None) -> None:
+        """Register ``topic`` with its type and offered QoS (its MCAP channel is written with
+        its first message).
 
         Parameters
         ----------
@@ -170,7 +203,7 @@ class BagWriter:
             Offered QoS profile(s) (:mod:`flexmpc_ros.recording.topics` vocabulary); ``None``
             uses the topic's preset (:func:`~flexmpc_ros.recording.topics.default_qos`).
 
-        Registering the same topic again with the same type returns the existing id.
+        Registering the same topic again with the same type does nothing.
 
         Raises
         ------
@@ -182,14 +215,19 @@ class BagWriter:
         if not isinstance(topic, str) or not topic.startswith("/"):
             raise ValueError(f"topic must be an absolute name starting with '/', got {topic!r}")
         full = normalize_type_name(type_name)
-        if topic in self._channels:
+        if topic in self._topic_types:
             if self._topic_types[topic] != full:
                 raise ValueError(
                     f"topic {topic} already registered with type {self._topic_types[topic]}, "
                     f"not {full}"
                 )
-            return self._channels[topic]
-        qos_yaml = qos_to_yaml(default_qos(topic) if qos is None else qos)
+            return
+        message_definition(full)  # FileNotFoundError now for a type that is not installed
+        self._topic_qos[topic] = qos_to_yaml(default_qos(topic) if qos is None else qos)
+        self._topic_types[topic] = full
+
+    def _register_channel(self, topic: str) -> int:
+        full = self._topic_types[topic]
         schema_id = self._schemas.get(full)
         if schema_id is None:
             schema_id = self._writer.register_schema(
@@ -202,21 +240,24 @@ class BagWriter:
             topic=topic,
             message_encoding=MessageEncoding.CDR,
             schema_id=schema_id,
-            metadata={"offered_qos_profiles": qos_yaml, "topic_type_hash": type_hash(full)},
+            metadata={"offered_qos_profiles": self._topic_qos[topic],
+                      "topic_type_hash": type_hash(full)},
         )
         self._channels[topic] = channel_id
-        self._topic_types[topic] = full
         self._sequence[channel_id] = 0
         return channel_id
 
     def _channel_for(self, topic: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            if topic not in TOPIC_TYPES:
-                raise ValueError(
-                    f"topic {topic!r} is not registered; call add_topic(topic, type_name) first"
-                )
-            cid = self.add_topic(topic, TOPIC_TYPES[topic])
+            if topic not in self._topic_types:
+                if topic not in TOPIC_TYPES:
+                    raise ValueError(
+                        f"topic {topic!r} is not registered; call add_topic(topic, type_name) "
+                        "first"
+                    )
+                self.add_topic(topic, TOPIC_TYPES[topic])
+            cid = self._register_channel(topic)
         return cid
 
     # ---- messages ----------------------------------------------------------------------------
@@ -234,7 +275,13 @@ class BagWriter:
         log_time_ns : int
             Receive time [ns], >= 0.
         publish_time_ns : int, optional
-            Source time [ns]; defaults to ``log_time_ns``.
+            Send time [ns], <= ``log_time_ns``; defaults to ``log_time_ns``.
+
+        Raises
+        ------
+        ValueError
+            For a time outside [0, 2**64) ns, a ``publish_time_ns`` after ``log_time_ns``, or
+            bytes without a CDR encapsulation header.
         """
         self._check_open()
         cid = self._channel_for(topic)
@@ -242,6 +289,11 @@ class BagWriter:
         pub_t = (
             log_t if publish_time_ns is None else _check_time("publish_time_ns", publish_time_ns)
         )
+        if pub_t > log_t:
+            raise ValueError(
+                f"publish_time_ns ({pub_t}) is after log_time_ns ({log_t}): a message is sent "
+                "before it is received"
+            )
         if not isinstance(cdr_bytes, (bytes, bytearray, memoryview)):
             raise TypeError(f"cdr_bytes must be bytes, got {type(cdr_bytes).__name__}")
         data = bytes(cdr_bytes)
@@ -266,15 +318,11 @@ class BagWriter:
     ) -> None:
         """Serialize ``msg`` (a dict from :mod:`flexmpc_ros.recording.messages`) and write it.
 
-        ``publish_time_ns`` defaults to the message's header stamp (the clock time for
-        ``/clock``), else to ``log_time_ns``.
+        ``publish_time_ns`` defaults to ``log_time_ns`` (a message written where it is made,
+        as in an in-process simulation, is sent and received at once).
         """
         self._check_open()
         self._channel_for(topic)
-        if publish_time_ns is None:
-            publish_time_ns = _source_time_ns(msg)
-            if publish_time_ns is None or publish_time_ns < 0:
-                publish_time_ns = log_time_ns
         self.write_raw(
             topic, cdr.encode(self._topic_types[topic], msg), log_time_ns, publish_time_ns
         )
@@ -322,7 +370,7 @@ class BagWriter:
 
     @property
     def topics(self) -> dict[str, str]:
-        """Registered topics and their types."""
+        """Registered topics and their types (with or without messages)."""
         return dict(self._topic_types)
 
     def _check_open(self) -> None:
@@ -335,17 +383,3 @@ class BagWriter:
     def __exit__(self, *exc) -> None:
         self.close()
 
-
-def _source_time_ns(msg) -> int | None:
-    from .messages import time_to_ns
-
-    getter = msg.get if isinstance(msg, dict) else (lambda k, d=None: getattr(msg, k, d))
-    h = getter("header", None)
-    if h is not None:
-        stamp = h.get("stamp") if isinstance(h, dict) else getattr(h, "stamp", None)
-        if stamp is not None:
-            return time_to_ns(stamp)
-    c = getter("clock", None)
-    if c is not None:
-        return time_to_ns(c)
-    return None

@@ -185,6 +185,12 @@ class RunData:
         return got or JointSeries(topic)
 
     @property
+    def time_base(self) -> str | None:
+        """``simulated`` or ``wall``: the clock of the file's times (metadata ``flexmpc_time``;
+        ``None`` for a recording without it)."""
+        return self.all_metadata.get("flexmpc_time", {}).get("time_base")
+
+    @property
     def message_count(self) -> int:
         return sum(t.count for t in self.topics.values())
 

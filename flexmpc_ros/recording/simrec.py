@@ -18,13 +18,14 @@ class SimRecorder:
     """Writes :func:`flexmpc_ros.sim.closedloop.simulate` to MCAP.
 
     Stamps, ``publish_time`` and ``log_time`` are all the simulated time (there is no
-    transport), so a lockstep ROS 2 recording of the same scenario has the same content.
+    transport: a message is sent and received when it is made), the file's time base
+    ``simulated``, so a lockstep ROS 2 recording of the same scenario has the same content.
     """
 
     def __init__(self, path, mode: str = "inprocess"):
         self.path = path
         self.mode = mode
-        self.bag = BagWriter(path)
+        self.bag = BagWriter(path, time_base="simulated")
         self._last_cmd_stamp_s = math.nan
         self._next_diag_s = 0.0
         self._model = None

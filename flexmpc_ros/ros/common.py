@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import gc
+import inspect
 import math
 import os
 import sys
@@ -227,6 +228,10 @@ class Diagnostics:
     endpoints : callable, optional
         ``endpoints() -> {key: matched count}``; added to the values as
         ``matched <pub|sub> <topic>`` (read by the launcher's connectivity check).
+    stamp_ns : callable, optional
+        ``stamp_ns() -> int``: the header stamp [ns]; default the node's clock (simulated
+        under ``use_sim_time``). The lockstep plant, the source of simulated time, gives its
+        own simulated time, so that a run's statuses share the time base of its data.
     """
 
     def __init__(
@@ -235,8 +240,10 @@ class Diagnostics:
         status: Callable[[], tuple[int, str, dict]],
         period_s: float = 0.2,
         endpoints: Callable[[], dict[str, int]] | None = None,
+        stamp_ns: Callable[[], int] | None = None,
     ):
         self._node = node
+        self._stamp_ns = stamp_ns
         self._status = status
         self._endpoints = endpoints
         self.name = node.get_fully_qualified_name().lstrip("/")
@@ -267,7 +274,10 @@ class Diagnostics:
             kv += [KeyValue(key=f"matched {k}", value=str(v)) for k, v in counts.items()]
         st.values = kv
         arr = DiagnosticArray()
-        arr.header.stamp = self._node.get_clock().now().to_msg()
+        if self._stamp_ns is None:
+            arr.header.stamp = self._node.get_clock().now().to_msg()
+        else:
+            arr.header.stamp.sec, arr.header.stamp.nanosec = divmod(int(self._stamp_ns()), NS_PER_S)
         arr.status = [st]
         self._pub.publish(arr)
         self.published += 1
@@ -286,6 +296,26 @@ def endpoint_counts(publishers: Mapping[str, object], subscriptions: Mapping[str
         return out
 
     return counts
+
+
+def with_message_info(fn: Callable[[object, dict], None]):
+    """A subscription callback that gets the message and its message info (a dict with
+    ``source_timestamp``, ``received_timestamp`` [ns], ...), under any executor.
+
+    rclpy passes the message info to a callback whose signature takes two arguments.
+    ``SingleThreadedExecutor`` then calls ``callback(msg, info)``; the ``EventsExecutor`` of
+    rclpy 7.1 (Jazzy) calls ``callback((msg, info))``, one tuple. The wrapper takes both forms.
+    """
+    def call(*args):
+        if len(args) == 1:
+            args = args[0]
+        fn(args[0], args[1])
+
+    call.__signature__ = inspect.Signature([
+        inspect.Parameter("msg", inspect.Parameter.POSITIONAL_ONLY),
+        inspect.Parameter("info", inspect.Parameter.POSITIONAL_ONLY),
+    ])
+    return call
 
 
 def stamp_ns_of(msg_time) -> int:

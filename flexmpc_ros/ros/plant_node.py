@@ -244,8 +244,10 @@ class PlantNode(FlexNode):
         self.rate = RateMeter()
         self._last_report = {}
 
-        self.diagnostics = Diagnostics(self, self._status, cfg.diagnostics_period_s,
-                                       endpoint_counts(pubs, {T.TORQUE_COMMAND: self.sub_cmd}))
+        self.diagnostics = Diagnostics(
+            self, self._status, cfg.diagnostics_period_s,
+            endpoint_counts(pubs, {T.TORQUE_COMMAND: self.sub_cmd}),
+            stamp_ns=None if self.realtime else self._sim_now_ns)
         self._steady = RclClock(clock_type=ClockType.STEADY_TIME)
         self._watch_timer = self.create_timer(0.01, self._on_watch, clock=self._steady)
         self._tick_timer = None
@@ -254,6 +256,10 @@ class PlantNode(FlexNode):
         self.get_logger().info(
             f"{cfg.mode} plant, {self.n_ticks} periods of {self.dt_s * 1e3:g} ms, "
             f"measurement every {self.kc} period(s); start: {cfg.start}")
+
+    def _sim_now_ns(self) -> int:
+        """Lockstep: the simulated time [ns] of the next plant tick (what /clock last said)."""
+        return self.i * self.dt_ns
 
     # ------------------------------------------------------------------ start
     def _on_start(self, _request, response):

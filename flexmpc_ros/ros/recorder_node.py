@@ -3,10 +3,13 @@
 Subscribes to every topic raw (CDR bytes, no deserialization) and writes them with
 :class:`flexmpc_ros.recording.bag.BagWriter`:
 
-- ``log_time`` = receive time on the node's clock (system time; simulated time under
-  ``use_sim_time``, as rosbag2 does), ``publish_time`` = the message's header stamp, read from the
-  CDR bytes (``int32 sec``, ``uint32 nanosec`` at bytes 4..12; every recorded type starts with a
-  Header or a Time);
+- rosbag2's times: ``log_time`` = when the recorder took the message, on the node's clock
+  (system time; simulated time under ``use_sim_time``, as rosbag2 does), ``publish_time`` = when
+  it was sent: the DDS source timestamp of the sample (message info). That timestamp is wall
+  time; under ``use_sim_time`` the recording's times are all simulated, so the publish time is
+  the simulated receive time less the transport delay measured on the wall clock (receipt minus
+  source timestamp). Either way ``publish_time <= log_time``, and the file's metadata
+  ``flexmpc_time`` names its time base (``simulated`` or ``wall``);
 - subscriptions with the topic's QoS (reliable where the publishers are reliable, transient
   local for ``/flexmpc/reference`` so the latched reference is recorded) and a deep queue
   (``depth``, default 10000 messages, 10 s of a 1 kHz topic) so that a stall of the recorder
@@ -38,8 +41,7 @@ from ..recording import topics as T
 from ..recording.bag import BagWriter
 from ..recording.topics import TOPIC_TYPES, default_qos
 from . import common
-from .codec import header_stamp_ns
-from .common import ERROR, OK, WARN, Diagnostics, FlexNode, qos, run_node
+from .common import ERROR, OK, WARN, Diagnostics, FlexNode, qos, run_node, with_message_info
 from .params import ConfigParameters
 
 
@@ -141,10 +143,13 @@ class RecorderNode(FlexNode):
                 "flush_period_s", "drain_s", "max_drain_s"},
         )
         cfg = self.params.config
-        self.bag = BagWriter(cfg.path, compression=cfg.compression)
+        self.sim_time = bool(self.get_parameter("use_sim_time").value)
+        self.bag = BagWriter(cfg.path, compression=cfg.compression,
+                             time_base="simulated" if self.sim_time else "wall")
         self.counts: dict[str, int] = {}
         self.lost = 0
         self.bad_stamps = 0
+        self.no_source_time = 0
         self.write_error: str | None = None
         self._rate_mark = (time.monotonic(), 0)     # (time, messages) at the last status
         self._last_msg = time.monotonic()
@@ -162,7 +167,7 @@ class RecorderNode(FlexNode):
             self.counts[topic] = 0
             events = SubscriptionEventCallbacks(message_lost=self._on_lost)
             self._subs[topic] = self.create_subscription(
-                _msg_class(TOPIC_TYPES[topic]), topic, self._callback(topic),
+                _msg_class(TOPIC_TYPES[topic]), topic, with_message_info(self._callback(topic)),
                 qos(topic, depth=cfg.depth), raw=True, event_callbacks=events,
             )
         self._flush_timer = self.create_timer(
@@ -181,23 +186,26 @@ class RecorderNode(FlexNode):
         clock = self.get_clock()
         # receive time on the node's clock: simulated under use_sim_time, else the system
         # clock, which time.time_ns reads without building rclpy Time objects
-        if self.get_parameter("use_sim_time").value:
-            def now_ns() -> int:
-                return clock.now().nanoseconds
-        else:
-            now_ns = time.time_ns
+        sim_time = self.sim_time
+        wall_ns = time.time_ns
         bag = self.bag
         counts = self.counts
         data_topic = topic != T.DIAGNOSTICS  # the quiet check after a stop ignores statuses
 
-        def on_message(data: bytes) -> None:
+        def on_message(data: bytes, info: dict) -> None:
             if self.write_error is not None:
                 return
-            log_ns = now_ns()
-            pub_ns = header_stamp_ns(data)
-            if pub_ns is None or pub_ns < 0:
-                self.bad_stamps += 1
+            wall = wall_ns()
+            log_ns = clock.now().nanoseconds if sim_time else wall
+            sent = info.get("source_timestamp") or 0
+            if sent <= 0:  # an rmw without source timestamps: sent when received
+                self.no_source_time += 1
                 pub_ns = log_ns
+            elif sim_time:
+                pub_ns = log_ns - max(0, wall - sent)
+            else:
+                pub_ns = sent
+            pub_ns = min(max(pub_ns, 0), log_ns)
             try:
                 bag.write_raw(topic, data, log_ns, pub_ns)
             except OSError as exc:
@@ -288,6 +296,7 @@ class RecorderNode(FlexNode):
             "messages_lost": self.lost,
             "rate_hz": (total - n0) / (now - t0) if now > t0 else 0.0,
             "bad_stamps": self.bad_stamps,
+            "no_source_time": self.no_source_time,
             "path": str(self.bag.path),
         }
         values.update({f"count {t}": n for t, n in self.counts.items()})
