@@ -228,8 +228,9 @@ def test_ros2_run_after_pip_install_into_a_prefix(tmp_path):
     src = _source_copy(tmp_path)
     prefix = tmp_path / "prefix"
     t0 = time.monotonic()
+    # --ignore-installed: else pip uninstalls this environment's flexmpc_ros first
     r = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
-                        "--prefix", str(prefix), str(src)],
+                        "--ignore-installed", "--prefix", str(prefix), str(src)],
                        capture_output=True, text=True, timeout=TOL["build_s"])
     build_s = time.monotonic() - t0
     assert r.returncode == 0, r.stdout + r.stderr
