@@ -147,6 +147,7 @@ def _wait_for_line(p: subprocess.Popen, text: str, timeout_s: float) -> str:
 
 # ---------------------------------------------------------------------------------------------
 def test_executables_are_the_console_scripts_and_have_launchers():
+    tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
     assert tuple(scripts) == ament.EXECUTABLES
     for exe in ament.EXECUTABLES:
