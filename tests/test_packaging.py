@@ -18,7 +18,6 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
-import tomllib
 
 from flexmpc_ros.ros import ament
 from flexmpc_ros.ros import launcher as L
