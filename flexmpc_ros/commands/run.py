@@ -23,6 +23,9 @@ from pathlib import Path
 
 from flexmpc_ros.commands._common import emit_json
 
+#: the ``--foxglove`` port when none is given: Foxglove's default for a WebSocket connection
+FOXGLOVE_PORT = 8765
+
 HELP = ("start the ROS 2 nodes as processes, run one scenario (lockstep or realtime), "
         "record it and print the metrics")
 
@@ -43,7 +46,16 @@ def add_arguments(p) -> None:
                    help="set a ROS parameter of a node (plant, observer, controller, pid, "
                         "recorder)")
     p.add_argument("--domain-id", type=int, default=None, metavar="N",
-                   help="ROS domain id (default: a free one from 1..100)")
+                   help="ROS domain id (default: a free one from 1..100); with --namespace, "
+                        "graphs of other namespaces may share it")
+    p.add_argument("--namespace", default="", metavar="NS",
+                   help="ROS namespace of the graph (/rig2): its nodes, topics, /clock and "
+                        "/diagnostics are under it; the recording holds those names")
+    p.add_argument("--foxglove", nargs="?", type=int, const=FOXGLOVE_PORT, default=None,
+                   metavar="PORT",
+                   help="serve the running graph live over the Foxglove WebSocket protocol on "
+                        f"PORT (default {FOXGLOVE_PORT}; the recorder serves it, on "
+                        "127.0.0.1 unless --param recorder:foxglove_host=...)")
     p.add_argument("--discovery", choices=("localhost", "subnet", "env"), default="localhost",
                    help="ROS_AUTOMATIC_DISCOVERY_RANGE of the nodes (default localhost)")
     p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
@@ -94,6 +106,14 @@ def run(args) -> int:
         parser.error(f"--rt-priority must be in 0..97, got {args.rt_priority}")
     if not args.connect_timeout > 0:
         parser.error(f"--connect-timeout must be positive, got {args.connect_timeout}")
+    if args.foxglove is not None and not 1 <= args.foxglove <= 65535:
+        parser.error(f"--foxglove PORT must be in 1..65535, got {args.foxglove}")
+    from flexmpc_ros.recording.topics import validate_namespace
+
+    try:
+        namespace = validate_namespace(args.namespace)
+    except ValueError as exc:
+        parser.error(f"--namespace: {exc}")
     bag = args.bag or _default_bag(args.controller, args.mode)
     injector = None
     if args.inject is not None:
@@ -119,7 +139,8 @@ def run(args) -> int:
             scenario, mode=args.mode, bag=bag, overrides=overrides, domain_id=args.domain_id,
             discovery=args.discovery, connect_timeout_s=args.connect_timeout,
             log_dir=args.log_dir, rt_priority=args.rt_priority, on_started=injector,
-            layout=args.layout, pin=not args.no_pin,
+            layout=args.layout, pin=not args.no_pin, namespace=namespace,
+            foxglove_port=args.foxglove or 0,
             announce=lambda text: print(f"flexmpc run: {text}", file=sys.stderr, flush=True),
         )
     except L.LaunchError as exc:

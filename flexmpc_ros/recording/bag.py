@@ -43,6 +43,9 @@ from .qos import qos_to_yaml
 from .topics import TOPIC_TYPES, default_qos
 
 RUN_METADATA_NAME = "flexmpc_run"
+#: metadata record ``{project topic: its name in the file}`` (``/flexmpc/measurement`` ->
+#: ``/rig2/flexmpc/measurement`` for a graph in namespace ``/rig2``)
+TOPIC_NAMES_METADATA_NAME = "flexmpc_topics"
 LIBRARY = f"flexmpc_ros/{__version__}; {LIBRARY_IDENTIFIER}"
 DEFAULT_CHUNK_SIZE = 768 * 1024  # rosbag2 / mcap C++ default chunk size [bytes]
 _UINT64_MAX = 2**64 - 1

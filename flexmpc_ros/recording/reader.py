@@ -27,7 +27,7 @@ from mcap.records import Channel, DataEnd, Footer, Header, Message, Metadata, Sc
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 
-from .bag import RUN_METADATA_NAME
+from .bag import RUN_METADATA_NAME, TOPIC_NAMES_METADATA_NAME
 from .messages import NS_PER_S
 from .qos import qos_from_yaml
 from .topics import (
@@ -119,7 +119,11 @@ class DiagnosticSample:
 
 @dataclass
 class TopicInfo:
-    """A channel of the recording."""
+    """A channel of the recording.
+
+    ``topic`` is the project's name of the topic (``/flexmpc/plant_state``), ``recorded_as``
+    the channel's name in the file (``/rig2/flexmpc/plant_state`` for a graph in namespace
+    ``/rig2``; the same name where the file has no ``flexmpc_topics`` metadata)."""
 
     topic: str
     type_name: str
@@ -129,6 +133,7 @@ class TopicInfo:
     type_hash: str = ""
     first_log_time_ns: int | None = None
     last_log_time_ns: int | None = None
+    recorded_as: str = ""
 
 
 @dataclass
@@ -143,7 +148,9 @@ class RunData:
     all_metadata : dict of str to dict
         Every metadata record, raw strings.
     topics : dict of str to TopicInfo
-        Every channel, with message counts.
+        Every channel, with message counts, by the project's topic names: a recording of a
+        graph in a namespace maps its names back through its ``flexmpc_topics`` metadata
+        (the namespace is the ``namespace`` entry of ``metadata``).
     joints : dict of str to JointSeries
         Every JointState topic; the project's JointState topics are always present (empty
         when not recorded).
@@ -286,9 +293,11 @@ class _Collector:
         self.decoders: dict[int, Any] = {}
         self.joints: dict[str, _JointAccumulator] = {}
         self.clock: list[int] = []
+        self.topic_of: dict[str, str] = {}  # name in the file -> the project's name
 
     def channel(self, schema: Schema | None, ch: Channel) -> TopicInfo:
-        info = self.run.topics.get(ch.topic)
+        topic = self.topic_of.get(ch.topic, ch.topic)
+        info = self.run.topics.get(topic)
         if info is None:
             qos_text = ch.metadata.get("offered_qos_profiles", "")
             try:
@@ -296,13 +305,14 @@ class _Collector:
             except ValueError:
                 qos = qos_text
             info = TopicInfo(
-                topic=ch.topic,
+                topic=topic,
+                recorded_as=ch.topic,
                 type_name=schema.name if schema is not None else "",
                 message_encoding=ch.message_encoding,
                 qos=qos,
                 type_hash=ch.metadata.get("topic_type_hash", ""),
             )
-            self.run.topics[ch.topic] = info
+            self.run.topics[topic] = info
         return info
 
     def message(self, schema: Schema | None, ch: Channel, msg: Message) -> None:
@@ -314,7 +324,8 @@ class _Collector:
         if info.last_log_time_ns is None or lt > info.last_log_time_ns:
             info.last_log_time_ns = lt
         type_name = info.type_name
-        wanted = type_name == JOINT_STATE or ch.topic in (DIAGNOSTICS, CLOCK)
+        topic = info.topic
+        wanted = type_name == JOINT_STATE or topic in (DIAGNOSTICS, CLOCK)
         if not wanted:
             return
         dec = self.decoders.get(ch.id)
@@ -330,11 +341,11 @@ class _Collector:
         try:
             decoded = dec(msg.data)
             if type_name == JOINT_STATE:
-                acc = self.joints.get(ch.topic)
+                acc = self.joints.get(topic)
                 if acc is None:
-                    acc = self.joints[ch.topic] = _JointAccumulator(ch.topic)
+                    acc = self.joints[topic] = _JointAccumulator(topic)
                 acc.add(decoded, msg.log_time, msg.publish_time)
-            elif ch.topic == DIAGNOSTICS:
+            elif topic == DIAGNOSTICS:
                 st = decoded.header.stamp
                 self.run.diagnostics.append(
                     DiagnosticSample(
@@ -353,6 +364,8 @@ class _Collector:
         self.run.all_metadata[md.name] = dict(md.metadata)
         if md.name == RUN_METADATA_NAME:
             self.run.metadata = decode_run_metadata(md.metadata)
+        elif md.name == TOPIC_NAMES_METADATA_NAME:
+            self.topic_of = {name: topic for topic, name in md.metadata.items()}
 
     def finish(self) -> RunData:
         for topic in JOINT_STATE_TOPICS:
@@ -375,12 +388,12 @@ def _read_indexed(f, run: RunData) -> bool:
     header = reader.get_header()
     run.profile, run.library = header.profile, header.library
     col = _Collector(run)
+    for md in reader.iter_metadata():  # first: the topic names of the file
+        col.metadata(md)
     for ch in summary.channels.values():  # topics without messages are listed too
         col.channel(summary.schemas.get(ch.schema_id), ch)
     for schema, ch, msg in reader.iter_messages(log_time_order=False):
         col.message(schema, ch, msg)
-    for md in reader.iter_metadata():
-        col.metadata(md)
     col.finish()
     return True
 

@@ -14,6 +14,7 @@ that left them at their defaults). The middleware layer turns these dicts into
 from __future__ import annotations
 
 import copy
+import re
 
 # ---- topic names -------------------------------------------------------------------------
 MEASUREMENT = "/flexmpc/measurement"
@@ -27,6 +28,55 @@ REFERENCE = "/flexmpc/reference"
 APPLIED_COMMAND = "/flexmpc/applied_command"
 DIAGNOSTICS = "/diagnostics"
 CLOCK = "/clock"
+
+#: topics that ROS keeps global by convention: rclpy's time source reads ``/clock`` and
+#: diagnostic_updater writes ``/diagnostics`` (absolute names); a node's namespace leaves them
+#: where they are, a remap moves them (``-r /clock:=/rig2/clock``)
+GLOBAL_TOPICS: tuple[str, ...] = (DIAGNOSTICS, CLOCK)
+
+
+def node_topic(topic: str) -> str:
+    """The name a node gives its endpoint of ``topic`` (one of :data:`TOPIC_TYPES`).
+
+    The flexmpc topics are relative (``flexmpc/measurement``): they resolve in the node's
+    namespace, so ``--ros-args -r __ns:=/rig2`` moves them to ``/rig2/flexmpc/...`` and the
+    default namespace keeps the names above. :data:`GLOBAL_TOPICS` stay absolute.
+    """
+    return topic if topic in GLOBAL_TOPICS else topic.lstrip("/")
+
+
+_NS_TOKEN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def validate_namespace(namespace: str) -> str:
+    """A ROS namespace in canonical form: ``""`` for the root, else ``/a`` or ``/a/b``.
+
+    A leading ``/`` may be left out (``rig2`` is ``/rig2``); ``/`` alone is the root.
+
+    Raises
+    ------
+    ValueError
+        If a token is not a ROS name token (a letter or ``_``, then letters, digits, ``_``).
+    """
+    if not isinstance(namespace, str):
+        raise ValueError(f"namespace must be a string, got {namespace!r}")
+    text = namespace.strip()
+    if text in ("", "/"):
+        return ""
+    tokens = text.strip("/").split("/")
+    if text.endswith("/") or any(not _NS_TOKEN.match(t) for t in tokens):
+        raise ValueError(
+            f"namespace must be like /rig2 or /lab/rig2 (tokens of letters, digits and _, not "
+            f"starting with a digit), got {namespace!r}")
+    return "/" + "/".join(tokens)
+
+
+def namespaced(topic: str, namespace: str) -> str:
+    """``topic`` as a graph started in ``namespace`` names it (``/rig2`` + ``/flexmpc/...``):
+    the launcher remaps :data:`GLOBAL_TOPICS` into the namespace too (its nodes' own clock and
+    statuses)."""
+    return validate_namespace(namespace) + topic
+
 
 # ---- message types -----------------------------------------------------------------------
 JOINT_STATE = "sensor_msgs/msg/JointState"

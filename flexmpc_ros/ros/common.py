@@ -241,7 +241,8 @@ class Diagnostics:
         self._endpoints = endpoints
         self.name = node.get_fully_qualified_name().lstrip("/")
         self.hardware_id = f"flexmpc_ros pid {os.getpid()}"
-        self._pub = node.create_publisher(DiagnosticArray, T.DIAGNOSTICS, qos(T.DIAGNOSTICS))
+        self._pub = node.create_publisher(DiagnosticArray, T.node_topic(T.DIAGNOSTICS),
+                                          qos(T.DIAGNOSTICS))
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._timer = node.create_timer(float(period_s), self.publish, clock=steady)
         self._last_endpoints: dict[str, int] | None = None
@@ -463,7 +464,7 @@ class ReferenceInput:
         self.n_refused = 0
         self._on_new = on_new
         self.sub = node.create_subscription(
-            JointState, T.REFERENCE, self._on_msg, qos(T.REFERENCE),
+            JointState, T.node_topic(T.REFERENCE), self._on_msg, qos(T.REFERENCE),
             qos_overriding_options=QOS_OVERRIDES(),
         )
 

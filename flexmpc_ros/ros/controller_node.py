@@ -115,12 +115,12 @@ class ControllerBase(FlexNode):
         self.cmd_codec = JointStateCodec(T.COMMAND_NAMES)
         qo = common.QOS_OVERRIDES()
         self.pub_cmd = self.create_publisher(
-            JointState, T.TORQUE_COMMAND, pub_qos(T.TORQUE_COMMAND),
+            JointState, T.node_topic(T.TORQUE_COMMAND), pub_qos(T.TORQUE_COMMAND),
             qos_overriding_options=qo)
         self._command_sink = command_sink
         self.reference = ReferenceInput(self, self._on_reference)
         self.sub_in = None if local_input else self.create_subscription(
-            JointState, input_topic, self.take_input,
+            JointState, T.node_topic(input_topic), self.take_input,
             qos(input_topic, mode=self.cfg.mode, control_reader=True), raw=True,
             qos_overriding_options=qo)
         self.input_topic = input_topic

@@ -194,12 +194,17 @@ def cpu_fractions(pids: dict[str, int], window_s: float = 1.0) -> dict[str, floa
 
 
 # ---------------------------------------------------------------------- watcher
-def _injector_node(domain_id: int, name: str, **node_kw):
+def _injector_node(domain_id: int, name: str, namespace: str = "", **node_kw):
     """A context of the injector's own (localhost discovery, the package's Fast DDS profile,
-    no signal handlers) on ``domain_id``, and a node ``name`` in it."""
+    no signal handlers) on ``domain_id``, and a node ``name`` in it, in the run's
+    ``namespace`` (with the run's remaps of ``/clock`` and ``/diagnostics``)."""
     import rclpy
 
     from . import launcher as L
+
+    args = L.namespace_arguments(namespace)
+    if args:
+        node_kw["cli_args"] = ["--ros-args", *args]
 
     with L._discovery_env("localhost"):
         ctx = rclpy.Context()
@@ -212,7 +217,7 @@ def _injector_node(domain_id: int, name: str, **node_kw):
 class _Watcher:
     """An rclpy node of the injector: reads /diagnostics, publishes garbage commands."""
 
-    def __init__(self, domain_id: int):
+    def __init__(self, domain_id: int, namespace: str = ""):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.experimental import EventsExecutor
@@ -221,18 +226,18 @@ class _Watcher:
         from .common import pub_qos, qos
 
         self.rclpy = rclpy
-        self.ctx, self.node = _injector_node(domain_id, "flexmpc_injector")
+        self.ctx, self.node = _injector_node(domain_id, "flexmpc_injector", namespace)
         self.ex = EventsExecutor(context=self.ctx)
         self.ex.add_node(self.node)
         self.lock = threading.Lock()
         self.last_rx: dict[str, float] = {}
         self.log: list[tuple[int, str, dict]] = []  # (wall ns, node, status)
-        self.node.create_subscription(DiagnosticArray, T.DIAGNOSTICS, self._on_diag,
+        self.node.create_subscription(DiagnosticArray, T.node_topic(T.DIAGNOSTICS), self._on_diag,
                                       qos(T.DIAGNOSTICS, depth=100))
-        self.pubs = {t: self.node.create_publisher(JointState, t, pub_qos(t))
+        self.pubs = {t: self.node.create_publisher(JointState, T.node_topic(t), pub_qos(t))
                      for t in (T.TORQUE_COMMAND, T.MEASUREMENT)}
         # the reference is transient local: so is this publisher (keep last 1)
-        self.pubs[T.REFERENCE] = self.node.create_publisher(JointState, T.REFERENCE,
+        self.pubs[T.REFERENCE] = self.node.create_publisher(JointState, T.node_topic(T.REFERENCE),
                                                             qos(T.REFERENCE))
         self.pub_cmd = self.pubs[T.TORQUE_COMMAND]
         self.params: dict[str, object] = {}
@@ -511,7 +516,8 @@ class FaultInjector:
         nodes' and every node's status has reached it, so that the matching is over before
         the loop runs."""
         domain = int(procs.env["ROS_DOMAIN_ID"])
-        self._watcher = _in_thread(lambda: _Watcher(domain), self._own_priority)
+        self._watcher = _in_thread(lambda: _Watcher(domain, procs.namespace),
+                                   self._own_priority)
         self._watcher.wait_joined(list(procs.procs), 5.0)
 
     def _run(self, procs) -> None:
@@ -522,7 +528,8 @@ class FaultInjector:
         domain = int(procs.env["ROS_DOMAIN_ID"])
         # its middleware threads inherit the creating thread's policy: with SCHED_FIFO beside
         # the realtime nodes it discovers them in ms instead of seconds (normal priority)
-        watcher = self._watcher or _in_thread(lambda: _Watcher(domain), self._own_priority)
+        watcher = self._watcher or _in_thread(lambda: _Watcher(domain, procs.namespace),
+                                              self._own_priority)
         self._watcher = None
         try:
             for f in self.faults:

@@ -103,8 +103,13 @@ def _lock_dir() -> Path:
     return d
 
 
-def _try_lock(domain_id: int) -> int | None:
-    fd = os.open(_lock_dir() / f"{domain_id}.lock", os.O_RDWR | os.O_CREAT, 0o666)
+def _lock_name(domain_id: int, namespace: str = "") -> str:
+    """``<id>.lock`` for a whole domain, ``<id>_rig2.lock`` for namespace ``/rig2`` in it."""
+    return f"{domain_id}{namespace.replace('/', '_')}.lock"
+
+
+def _try_lock(domain_id: int, namespace: str = "") -> int | None:
+    fd = os.open(_lock_dir() / _lock_name(domain_id, namespace), os.O_RDWR | os.O_CREAT, 0o666)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as exc:
@@ -116,11 +121,14 @@ def _try_lock(domain_id: int) -> int | None:
 
 
 def lease_domain(domain_id: int | None = None, candidates: Iterable[int] = range(1, 101),
-                 probe_s: float = 0.3) -> DomainLease:
+                 probe_s: float = 0.3, namespace: str = "") -> DomainLease:
     """Lease a domain id: the given one (locked, no probe), or the first free candidate.
 
     A candidate is free when its lock file can be locked and, with the lock held, no node is
-    seen on it within ``probe_s`` (localhost discovery).
+    seen on it within ``probe_s`` (localhost discovery). A given id with a ``namespace`` locks
+    only that namespace of the domain: graphs in other namespaces share the domain without
+    crossing (their topics, clock and statuses are all under their namespace), so two
+    ``flexmpc run --domain-id N --namespace ...`` of different namespaces run side by side.
 
     Raises
     ------
@@ -130,9 +138,10 @@ def lease_domain(domain_id: int | None = None, candidates: Iterable[int] = range
     if domain_id is not None:
         if not (isinstance(domain_id, int) and 0 <= domain_id <= 232):
             raise LaunchError(f"domain id must be an integer in 0..232, got {domain_id!r}")
-        fd = _try_lock(domain_id)
+        fd = _try_lock(domain_id, namespace)
         if fd is None:
-            raise LaunchError(f"domain id {domain_id} is in use by another flexmpc run")
+            where = f"namespace {namespace} of domain id" if namespace else "domain id"
+            raise LaunchError(f"{where} {domain_id} is in use by another flexmpc run")
         return DomainLease(domain_id, fd)
     own = os.environ.get("ROS_DOMAIN_ID", "0")
     for cand in candidates:
@@ -224,6 +233,23 @@ def child_env(domain_id: int, discovery: str = "localhost") -> dict[str, str]:
     return env
 
 
+def namespace_arguments(namespace: str) -> list[str]:
+    """ROS arguments (after ``--ros-args``) that put a node into ``namespace``, with the
+    graph's own simulated time and statuses: ``-r __ns:=NS`` moves the flexmpc topics (they
+    are relative), and ``/clock`` and ``/diagnostics``, global by ROS convention, are remapped
+    to ``NS/clock`` and ``NS/diagnostics``. Two lockstep graphs in one domain each need their
+    own clock, and a graph's launcher judges the graph from its nodes' statuses only. Empty
+    for the root namespace.
+    """
+    ns = T.validate_namespace(namespace)
+    if not ns:
+        return []
+    out = ["-r", f"__ns:={ns}"]
+    for topic in T.GLOBAL_TOPICS:
+        out += ["-r", f"{topic}:={T.namespaced(topic, ns)}"]
+    return out
+
+
 # ---------------------------------------------------------------------- processes
 def _set_pdeathsig() -> None:  # pragma: no cover - runs in the child between fork and exec
     try:
@@ -273,6 +299,7 @@ class ProcessSet:
         self.env = dict(env)
         self.procs: dict[str, NodeProcess] = {}
         self.bag: Path | None = None  # the recording the recorder writes (run_graph)
+        self.namespace = ""           # the graph's ROS namespace (run_graph)
 
     def start(self, name: str, argv: list[str]) -> NodeProcess:
         out = self.log_dir / f"{name}.stdout.log"
@@ -580,7 +607,8 @@ def node_parameters(scenario, node: str, mode: str, bag: str | None = None,
 class _Launcher:
     """The launcher's own node: reference publisher, diagnostics reader, start client."""
 
-    def __init__(self, domain_id: int, discovery: str, q_ref_rad: float, stamp_ns: int):
+    def __init__(self, domain_id: int, discovery: str, q_ref_rad: float, stamp_ns: int,
+                 namespace: str = ""):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.experimental import EventsExecutor
@@ -594,20 +622,25 @@ class _Launcher:
             self.ctx = rclpy.Context()
             rclpy.init(context=self.ctx, domain_id=domain_id,
                        signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        args = namespace_arguments(namespace)
         self.node = rclpy.create_node("flexmpc_launcher", context=self.ctx,
-                                      start_parameter_services=False)
+                                      start_parameter_services=False,
+                                      cli_args=["--ros-args", *args] if args else None)
         self.executor = EventsExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self.status: dict[str, dict] = {}
-        self.node.create_subscription(DiagnosticArray, T.DIAGNOSTICS, self._on_diag,
+        self.node.create_subscription(DiagnosticArray, T.node_topic(T.DIAGNOSTICS), self._on_diag,
                                       qos(T.DIAGNOSTICS, depth=100))
-        self.ref_pub = self.node.create_publisher(JointState, T.REFERENCE, qos(T.REFERENCE))
+        self.ref_pub = self.node.create_publisher(JointState, T.node_topic(T.REFERENCE),
+                                                  qos(T.REFERENCE))
         msg = JointState()
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
         msg.name = list(T.COMMAND_NAMES)
         msg.position = [float(q_ref_rad)]
         self.ref_pub.publish(msg)
-        self.start_client = self.node.create_client(Trigger, "/plant/start")
+        # relative: the plant's ~/start in the launcher's namespace
+        self.start_client = self.node.create_client(Trigger, "plant/start")
+        self.start_service = self.node.resolve_service_name("plant/start")
         self.Trigger = Trigger
 
     def _on_diag(self, msg) -> None:
@@ -630,12 +663,12 @@ class _Launcher:
         deadline = time.monotonic() + timeout_s
         while not self.start_client.service_is_ready():
             if time.monotonic() > deadline:
-                return False, "the service /plant/start did not appear"
+                return False, f"the service {self.start_service} did not appear"
             self.spin(0.05)
         fut = self.start_client.call_async(self.Trigger.Request())
         while not fut.done():
             if time.monotonic() > deadline:
-                return False, "no answer from /plant/start"
+                return False, f"no answer from {self.start_service}"
             self.spin(0.02)
         res = fut.result()
         return bool(res.success), res.message
@@ -716,6 +749,8 @@ def run_graph(
     layout: str | None = None,
     announce=None,
     pin: bool = True,
+    namespace: str = "",
+    foxglove_port: int = 0,
 ) -> RunResult:
     """Start the graph for ``scenario``, run it to the end, stop it; see the module docstring.
 
@@ -755,6 +790,15 @@ def run_graph(
     announce : callable, optional
         ``announce(text)`` once the processes are started: the domain id and the nodes, so
         that a user can attach ``ros2 topic echo`` to the running graph.
+    namespace : str
+        ROS namespace of the graph (``/rig2``; default the root): every node and topic, its
+        ``/clock`` and ``/diagnostics`` too, are under it (:func:`namespace_arguments`); the
+        recording holds the names as they were on the graph, and the reader gives the
+        analysis the names without the namespace. With ``domain_id`` given, only that
+        namespace of the domain is leased, so graphs of other namespaces can share it.
+    foxglove_port : int
+        Serve the graph's topics live over the Foxglove WebSocket protocol on this port (the
+        recorder does: :mod:`.liveview`); 0: no live view.
 
     Returns
     -------
@@ -769,7 +813,18 @@ def run_graph(
         raise LaunchError(f"mode must be one of {MODES}, got {mode!r}")
     if discovery not in ("localhost", "subnet", "env"):
         raise LaunchError(f"discovery must be localhost, subnet or env, got {discovery!r}")
+    try:
+        namespace = T.validate_namespace(namespace)
+    except ValueError as exc:
+        raise LaunchError(str(exc)) from None
+    ns_args = namespace_arguments(namespace)
     overrides = list(overrides)
+    if (not isinstance(foxglove_port, int) or isinstance(foxglove_port, bool)
+            or not 0 <= foxglove_port <= 65535):
+        raise LaunchError(f"foxglove_port must be a TCP port 1..65535 or 0 (no live view), "
+                          f"got {foxglove_port!r}")
+    if foxglove_port:
+        overrides.append(("recorder", "foxglove_port", foxglove_port))
     if layout is None:
         layout = getattr(on_started, "layout", "composed")
     processes = graph_processes(scenario.controller, layout)
@@ -791,7 +846,7 @@ def run_graph(
         bag.unlink()  # an old recording must not pass for this run's if the recorder fails
     # (anything else, e.g. a device such as /dev/full, is opened for writing as it is)
     metadata = dict(scenario.describe())
-    metadata.update({"mode": mode, "transport": "ros2"})
+    metadata.update({"mode": mode, "transport": "ros2", "namespace": namespace or "/"})
     if extra_metadata:
         metadata.update(extra_metadata)
     if run_timeout_s is None:
@@ -808,20 +863,22 @@ def run_graph(
     own_logs = log_dir is None
     logs = Path(tempfile.mkdtemp(prefix="flexmpc_run_")) if own_logs else Path(log_dir)
     logs.mkdir(parents=True, exist_ok=True)
-    lease = lease_domain(domain_id)
+    lease = lease_domain(domain_id, namespace=namespace)
     procs = ProcessSet(logs, child_env(lease.domain_id, discovery))
     procs.bag = bag
+    procs.namespace = namespace
     launcher = None
     ok = False
     try:
         # the launcher's participant first: discovery then finds every node as it comes up
         stamp = 0 if mode == "lockstep" else time.time_ns()
-        launcher = _Launcher(lease.domain_id, discovery, scenario.q_ref_rad, stamp)
+        launcher = _Launcher(lease.domain_id, discovery, scenario.q_ref_rad, stamp, namespace)
         for pname, hosted in processes.items():
             sections = {n: node_parameters(scenario, n, mode, str(bag), overrides, metadata)
                         for n in hosted}
             pfile = write_params_file(logs / f"{pname}.params.yaml", sections)
-            argv = [python, "-m", MODULES[pname], "--ros-args", "--params-file", str(pfile)]
+            argv = [python, "-m", MODULES[pname], "--ros-args", *ns_args,
+                    "--params-file", str(pfile)]
             for n, key, value in overrides:
                 if n in hosted and key.startswith("qos_overrides."):
                     argv += ["-p", f"{key}:={value}"]
@@ -831,8 +888,13 @@ def run_graph(
             hosted = "; ".join(f"{p} (pid {procs.procs[p].pid}): {', '.join(n)}"
                                for p, n in processes.items())
             rng = procs.env.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "(default)")
+            live = ""
+            if foxglove_port:
+                host = next((v for n, k, v in overrides
+                             if n == "recorder" and k == "foxglove_host"), "127.0.0.1")
+                live = f"; live view (Foxglove WebSocket): ws://{host}:{foxglove_port}"
             announce(f"ROS_DOMAIN_ID={lease.domain_id} ROS_AUTOMATIC_DISCOVERY_RANGE={rng}; "
-                     f"processes: {hosted}")
+                     f"namespace {namespace or '/'}; processes: {hosted}{live}")
 
         # ---- wait until connected
         expected = expected_matches(scenario.controller, mode, layout=layout)

@@ -141,14 +141,14 @@ class ObserverNode(FlexNode):
 
         qo = common.QOS_OVERRIDES()
         self.pub_est = self.create_publisher(
-            JointState, T.STATE_ESTIMATE, pub_qos(T.STATE_ESTIMATE),
+            JointState, T.node_topic(T.STATE_ESTIMATE), pub_qos(T.STATE_ESTIMATE),
             qos_overriding_options=qo)
         self.sub_meas = self.create_subscription(
-            JointState, T.MEASUREMENT, self._on_measurement,
+            JointState, T.node_topic(T.MEASUREMENT), self._on_measurement,
             qos(T.MEASUREMENT, mode=self.cfg.mode, control_reader=True), raw=True,
             qos_overriding_options=qo)
         self.sub_cmd = None if local_commands else self.create_subscription(
-            JointState, T.TORQUE_COMMAND, self.take_command,
+            JointState, T.node_topic(T.TORQUE_COMMAND), self.take_command,
             qos(T.TORQUE_COMMAND, mode=self.cfg.mode, control_reader=True), raw=True,
             qos_overriding_options=qo)
 

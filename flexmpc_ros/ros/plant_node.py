@@ -198,13 +198,15 @@ class PlantNode(FlexNode):
         qo = common.QOS_OVERRIDES()
         md = cfg.mode
         self.pub_meas = self.create_publisher(
-            JointState, T.MEASUREMENT, pub_qos(T.MEASUREMENT), qos_overriding_options=qo)
+            JointState, T.node_topic(T.MEASUREMENT), pub_qos(T.MEASUREMENT),
+            qos_overriding_options=qo)
         self.pub_state = self.create_publisher(
-            JointState, T.PLANT_STATE, pub_qos(T.PLANT_STATE), qos_overriding_options=qo)
-        self.pub_clock = self.create_publisher(Clock, T.CLOCK, qos(T.CLOCK)) \
+            JointState, T.node_topic(T.PLANT_STATE), pub_qos(T.PLANT_STATE),
+            qos_overriding_options=qo)
+        self.pub_clock = self.create_publisher(Clock, T.node_topic(T.CLOCK), qos(T.CLOCK)) \
             if not self.realtime else None
         self.sub_cmd = self.create_subscription(
-            JointState, T.TORQUE_COMMAND, self._on_command,
+            JointState, T.node_topic(T.TORQUE_COMMAND), self._on_command,
             qos(T.TORQUE_COMMAND, mode=md, control_reader=True),
             raw=True, qos_overriding_options=qo)
         pubs = {T.MEASUREMENT: self.pub_meas, T.PLANT_STATE: self.pub_state}

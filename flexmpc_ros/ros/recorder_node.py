@@ -21,6 +21,15 @@ Subscribes to every topic raw (CDR bytes, no deserialization) and writes them wi
 Lost messages are counted from the middleware's ``message_lost`` events and reported as
 ``messages_lost`` in the recorder's diagnostics (which :func:`flexmpc_ros.analysis.runs.
 realtime_metrics` reads).
+
+Topic names: the recorder subscribes by the nodes' names (:func:`~flexmpc_ros.recording.
+topics.node_topic`), which resolve in its namespace and through its remaps, and records each
+topic under that resolved name, as rosbag2 does (``/rig2/flexmpc/plant_state``). The metadata
+record ``flexmpc_topics`` maps each project topic to its name in the file, so that the reader
+gives the analysis the project's names whatever the namespace.
+
+Live view: with ``foxglove_port`` set, the recorder also serves every topic it takes over the
+Foxglove WebSocket protocol (:mod:`flexmpc_ros.ros.liveview`).
 """
 from __future__ import annotations
 
@@ -35,7 +44,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 
 from ..recording import topics as T
-from ..recording.bag import BagWriter
+from ..recording.bag import TOPIC_NAMES_METADATA_NAME, BagWriter
 from ..recording.topics import TOPIC_TYPES, default_qos
 from . import common
 from .codec import header_stamp_ns
@@ -95,6 +104,16 @@ class RecorderConfig:
         metadata={"doc": "period of the /diagnostics status", "unit": "s", "min": 0.01,
                   "max": 60.0},
     )
+    foxglove_port: int = field(
+        default=0,
+        metadata={"doc": "serve the recorded topics live over the Foxglove WebSocket protocol "
+                  "on this TCP port (0: no live view)", "unit": "", "min": 0, "max": 65535},
+    )
+    foxglove_host: str = field(
+        default="127.0.0.1",
+        metadata={"doc": "address the live view listens on (0.0.0.0: every interface)",
+                  "unit": ""},
+    )
 
     def __post_init__(self):
         if not isinstance(self.path, str) or not self.path:
@@ -107,6 +126,14 @@ class RecorderConfig:
                     f"RecorderConfig.topics: unknown topic {t!r}; expected some of "
                     f"{sorted(TOPIC_TYPES)}"
                 )
+        if (not isinstance(self.foxglove_port, int) or isinstance(self.foxglove_port, bool)
+                or not 0 <= self.foxglove_port <= 65535):
+            raise ValueError(
+                f"RecorderConfig.foxglove_port must be a TCP port 1..65535 or 0 (no live view), "
+                f"got {self.foxglove_port!r}")
+        if not isinstance(self.foxglove_host, str) or not self.foxglove_host.strip():
+            raise ValueError(
+                f"RecorderConfig.foxglove_host must be an address, got {self.foxglove_host!r}")
         if self.compression not in ("zstd", "lz4", "none"):
             raise ValueError(
                 f"RecorderConfig.compression must be zstd, lz4 or none, got {self.compression!r}"
@@ -149,11 +176,22 @@ class RecorderNode(FlexNode):
         self._rate_mark = (time.monotonic(), 0)     # (time, messages) at the last status
         self._last_msg = time.monotonic()
         self._stop_at: float | None = None
+        #: the name of each topic on the graph (namespace and remaps applied)
+        self.recorded_as = {t: self.resolve_topic_name(T.node_topic(t)) for t in cfg.topic_list}
+        self.live = None
         try:
             if cfg.run_metadata:
                 self.bag.add_run_metadata(json.loads(cfg.run_metadata))
-            for topic in cfg.topic_list:
-                self.bag.add_topic(topic, TOPIC_TYPES[topic], default_qos(topic))
+            self.bag.add_metadata(TOPIC_NAMES_METADATA_NAME, self.recorded_as)
+            for topic, name in self.recorded_as.items():
+                self.bag.add_topic(name, TOPIC_TYPES[topic], default_qos(topic))
+            if cfg.foxglove_port:
+                from .liveview import LiveView
+
+                self.live = LiveView(
+                    {name: TOPIC_TYPES[t] for t, name in self.recorded_as.items()},
+                    cfg.foxglove_host, cfg.foxglove_port,
+                    name=f"flexmpc_ros {self.get_namespace()}")
         except Exception:
             self.bag.close()
             raise
@@ -162,7 +200,7 @@ class RecorderNode(FlexNode):
             self.counts[topic] = 0
             events = SubscriptionEventCallbacks(message_lost=self._on_lost)
             self._subs[topic] = self.create_subscription(
-                _msg_class(TOPIC_TYPES[topic]), topic, self._callback(topic),
+                _msg_class(TOPIC_TYPES[topic]), T.node_topic(topic), self._callback(topic),
                 qos(topic, depth=cfg.depth), raw=True, event_callbacks=events,
             )
         self._flush_timer = self.create_timer(
@@ -175,6 +213,8 @@ class RecorderNode(FlexNode):
             common.endpoint_counts({}, self._subs),
         )
         self.get_logger().info(f"recording {len(self._subs)} topics to {cfg.path}")
+        if self.live is not None:
+            self.get_logger().info(f"live view (Foxglove WebSocket) at {self.live.url}")
 
     # ------------------------------------------------------------------ messages
     def _callback(self, topic: str):
@@ -189,6 +229,8 @@ class RecorderNode(FlexNode):
         bag = self.bag
         counts = self.counts
         data_topic = topic != T.DIAGNOSTICS  # the quiet check after a stop ignores statuses
+        name = self.recorded_as[topic]
+        live = self.live.sender(name) if self.live is not None else None
 
         def on_message(data: bytes) -> None:
             if self.write_error is not None:
@@ -198,8 +240,10 @@ class RecorderNode(FlexNode):
             if pub_ns is None or pub_ns < 0:
                 self.bad_stamps += 1
                 pub_ns = log_ns
+            if live is not None:
+                live(data, log_ns)
             try:
-                bag.write_raw(topic, data, log_ns, pub_ns)
+                bag.write_raw(name, data, log_ns, pub_ns)
             except OSError as exc:
                 self._fail(f"cannot write {bag.path}: {exc}")
                 return
@@ -264,6 +308,9 @@ class RecorderNode(FlexNode):
             self.finished = True
 
     def close(self) -> None:
+        if self.live is not None:
+            self.live.close()
+            self.live = None
         if not self.bag.closed:
             try:
                 self.bag.close()
@@ -290,6 +337,8 @@ class RecorderNode(FlexNode):
             "bad_stamps": self.bad_stamps,
             "path": str(self.bag.path),
         }
+        if self.live is not None:
+            values["live_view"] = self.live.url
         values.update({f"count {t}": n for t, n in self.counts.items()})
         if self.write_error is not None:
             return ERROR, self.write_error, values
