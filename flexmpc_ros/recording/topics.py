@@ -63,8 +63,8 @@ def validate_namespace(namespace: str) -> str:
     text = namespace.strip()
     if text in ("", "/"):
         return ""
-    tokens = text.strip("/").split("/")
-    if text.endswith("/") or any(not _NS_TOKEN.match(t) for t in tokens):
+    tokens = (text[1:] if text.startswith("/") else text).split("/")
+    if any(not _NS_TOKEN.match(t) for t in tokens):
         raise ValueError(
             f"namespace must be like /rig2 or /lab/rig2 (tokens of letters, digits and _, not "
             f"starting with a digit), got {namespace!r}")

@@ -1,0 +1,125 @@
+"""Namespaces: two graphs in one ROS domain under two namespaces at the same time do not cross.
+
+Each is a ``flexmpc run --namespace NS`` process on the same ``--domain-id``; the runs differ
+(MPC with a 0.5 rad step, PID with 0.3 rad) and are lockstep, so a graph that took a message,
+a clock tick or a reference of the other would no longer equal its in-process simulation.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from flexmpc_ros.analysis.runs import response_series, run_metrics  # noqa: E402
+from flexmpc_ros.recording import topics as T  # noqa: E402
+from flexmpc_ros.recording.reader import read_run  # noqa: E402
+from flexmpc_ros.ros import launcher as L  # noqa: E402
+from flexmpc_ros.sim.closedloop import Scenario, simulate  # noqa: E402
+
+TOL = 1e-9           # lockstep against the in-process simulation (as tests/test_ros_graph.py)
+DURATION_S = 0.5
+RUN_TIMEOUT_S = 240  # both graphs on a shared 2-core machine, with start-up
+
+
+# ---------------------------------------------------------------------- names (no graph)
+@pytest.mark.parametrize("given, want", [("", ""), ("/", ""), ("rig2", "/rig2"),
+                                         ("/rig2", "/rig2"), ("/lab/rig_2", "/lab/rig_2")])
+def test_namespace_canonical_form(given, want):
+    assert T.validate_namespace(given) == want
+
+
+@pytest.mark.parametrize("bad", ["/rig2/", "/2rig", "/rig-2", "//rig", "/rig 2", 7])
+def test_bad_namespace_is_refused_naming_it(bad):
+    with pytest.raises(ValueError, match="namespace"):
+        T.validate_namespace(bad)
+
+
+def test_node_topics_relative_but_clock_and_diagnostics():
+    assert T.node_topic(T.MEASUREMENT) == "flexmpc/measurement"
+    assert T.node_topic(T.CLOCK) == "/clock" and T.node_topic(T.DIAGNOSTICS) == "/diagnostics"
+    assert L.namespace_arguments("") == []
+    assert L.namespace_arguments("rig2") == [
+        "-r", "__ns:=/rig2", "-r", "/diagnostics:=/rig2/diagnostics",
+        "-r", "/clock:=/rig2/clock"]
+
+
+def test_namespace_lease_shares_the_domain_but_not_the_namespace():
+    with L.lease_domain() as whole:
+        d = whole.domain_id
+        with L.lease_domain(d, namespace="/rig1"), L.lease_domain(d, namespace="/rig2"):
+            with pytest.raises(L.LaunchError, match="namespace /rig1 of domain id"):
+                L.lease_domain(d, namespace="/rig1")
+
+
+def test_run_refuses_a_bad_namespace():
+    p = subprocess.run([sys.executable, "-m", "flexmpc_ros.cli", "run", "--namespace", "/a/",
+                        "--duration", "0.1"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "--namespace" in p.stderr
+
+
+# ---------------------------------------------------------------------- two graphs
+RIGS = {
+    "/rig1": (Scenario(controller="mpc", duration_s=DURATION_S, step_rad=0.5), ["--step", "0.5"]),
+    "/rig2": (Scenario(controller="pid", duration_s=DURATION_S, step_rad=0.3),
+              ["--controller", "pid", "--step", "0.3"]),
+}
+
+
+@pytest.mark.ros
+def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
+    t0 = time.monotonic()
+    with L.lease_domain() as lease:  # keeps other runs off this domain while both run
+        procs = {}
+        for ns, (_sc, args) in RIGS.items():
+            bag = tmp_path / f"{ns.strip('/')}.mcap"
+            argv = [sys.executable, "-m", "flexmpc_ros.cli", "run", "--mode", "lockstep",
+                    "--duration", str(DURATION_S), "--namespace", ns, "--domain-id",
+                    str(lease.domain_id), "--bag", str(bag), "--json", *args]
+            procs[ns] = (bag, subprocess.Popen(argv, stdout=subprocess.PIPE,
+                                               stderr=subprocess.PIPE, text=True))
+        outs = {}
+        try:
+            for ns, (_bag, p) in procs.items():
+                out, err = p.communicate(timeout=RUN_TIMEOUT_S)
+                assert p.returncode == 0, f"{ns}: {err[-2000:]}"
+                assert f"ROS_DOMAIN_ID={lease.domain_id}" in err and f"namespace {ns}" in err
+                outs[ns] = json.loads(out)
+        finally:
+            for _bag, p in procs.values():
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
+    print(f"two namespaced graphs: {time.monotonic() - t0:.1f} s")
+
+    for ns, (sc, _args) in RIGS.items():
+        run = read_run(procs[ns][0])
+        assert outs[ns]["domain_id"] == lease.domain_id
+        assert run.metadata["namespace"] == ns
+        # the file holds the names of the graph, every one under its namespace
+        for topic, info in run.topics.items():
+            assert info.recorded_as == ns + topic, (ns, topic, info.recorded_as)
+        n = sc.n_plant_steps
+        counts = {t: info.count for t, info in run.topics.items()}
+        assert counts[T.PLANT_STATE] == n + 1 and counts[T.MEASUREMENT] == n
+        assert counts[T.TORQUE_COMMAND] == n and counts[T.REFERENCE] == 1
+        assert counts[T.CLOCK] == n                       # its own clock only
+        assert (np.diff(run.clock_ns) > 0).all() and run.clock_ns[-1] <= DURATION_S * 1e9
+        names = {s["name"] for d in run.diagnostics for s in d.statuses}
+        assert names and all(name.startswith(ns.lstrip("/") + "/") for name in names), names
+        # lockstep: equal to its own in-process simulation, so nothing of the other came in
+        ref = simulate(sc)
+        m = run_metrics(run)
+        for key in ("settle_1mm_ms", "overshoot_pct", "peak_u10_mm", "max_abs_torque_nm"):
+            want, got = ref.metrics[key], m[key]
+            assert (got is None and want is None) or math.isclose(
+                got, want, rel_tol=TOL, abs_tol=TOL), (ns, key, got, want)
+        s = response_series(run)
+        np.testing.assert_allclose(s["q_rad"], ref.q_rad, rtol=0, atol=TOL)
+        np.testing.assert_allclose(s["tau_nm"], ref.tau_nm, rtol=0, atol=TOL)
