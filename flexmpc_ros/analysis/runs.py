@@ -371,6 +371,8 @@ def run_summary(run: RunData) -> dict:
             "last_s": None if last is None else last / NS_PER_S,
             "type_hash": info.type_hash,
         }
+        if info.recorded_as and info.recorded_as != name:  # a graph in a namespace
+            entry["recorded_as"] = info.recorded_as
         if isinstance(info.qos, list) and info.qos:
             q = info.qos[0]
             entry["qos"] = {k: q.get(k) for k in ("reliability", "durability", "history", "depth")}
