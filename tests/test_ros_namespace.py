@@ -1,15 +1,16 @@
 """Namespaces: two graphs in one ROS domain under two namespaces at the same time do not cross.
 
-Each is a ``flexmpc run --namespace NS`` process on the same ``--domain-id``; the runs differ
-(MPC with a 0.5 rad step, PID with 0.3 rad) and are lockstep, so a graph that took a message,
-a clock tick or a reference of the other would no longer equal its in-process simulation.
+Each is a :func:`~flexmpc_ros.ros.launcher.run_graph` in its own namespace on the same domain
+id (what ``flexmpc run --namespace NS --domain-id N`` does); the runs differ (MPC with a
+0.5 rad step, PID with 0.3 rad) and are lockstep, so a graph that took a message, a clock tick
+or a reference of the other would no longer equal its in-process simulation.
 """
 from __future__ import annotations
 
-import json
 import math
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -66,41 +67,57 @@ def test_run_refuses_a_bad_namespace():
 
 # ---------------------------------------------------------------------- two graphs
 RIGS = {
-    "/rig1": (Scenario(controller="mpc", duration_s=DURATION_S, step_rad=0.5), ["--step", "0.5"]),
-    "/rig2": (Scenario(controller="pid", duration_s=DURATION_S, step_rad=0.3),
-              ["--controller", "pid", "--step", "0.3"]),
+    "/rig1": Scenario(controller="mpc", duration_s=DURATION_S, step_rad=0.5),
+    "/rig2": Scenario(controller="pid", duration_s=DURATION_S, step_rad=0.3),
 }
+
+
+class _Together:
+    """``run_graph``'s start hook: each graph waits, connected, until the other one is too, so
+    that both are connected at the same time (each launcher checks its exact matched-endpoint
+    counts, which a graph seeing the other's endpoints would not have) and both plants run at
+    the same time."""
+
+    def __init__(self, barrier: threading.Barrier):
+        self.barrier = barrier
+
+    def prepare(self, procs) -> None:
+        self.barrier.wait(timeout=RUN_TIMEOUT_S)
+
+    def __call__(self, procs) -> None:
+        pass
 
 
 @pytest.mark.ros
 def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
     t0 = time.monotonic()
-    with L.lease_domain() as lease:  # keeps other runs off this domain while both run
-        procs = {}
-        for ns, (_sc, args) in RIGS.items():
-            bag = tmp_path / f"{ns.strip('/')}.mcap"
-            argv = [sys.executable, "-m", "flexmpc_ros.cli", "run", "--mode", "lockstep",
-                    "--duration", str(DURATION_S), "--namespace", ns, "--domain-id",
-                    str(lease.domain_id), "--bag", str(bag), "--json", *args]
-            procs[ns] = (bag, subprocess.Popen(argv, stdout=subprocess.PIPE,
-                                               stderr=subprocess.PIPE, text=True))
-        outs = {}
+    barrier = threading.Barrier(len(RIGS))
+    results: dict[str, object] = {}
+
+    def run(ns: str, sc: Scenario, domain_id: int) -> None:
         try:
-            for ns, (_bag, p) in procs.items():
-                out, err = p.communicate(timeout=RUN_TIMEOUT_S)
-                assert p.returncode == 0, f"{ns}: {err[-2000:]}"
-                assert f"ROS_DOMAIN_ID={lease.domain_id}" in err and f"namespace {ns}" in err
-                outs[ns] = json.loads(out)
-        finally:
-            for _bag, p in procs.values():
-                if p.poll() is None:
-                    p.kill()
-                    p.wait()
+            results[ns] = L.run_graph(
+                sc, mode="lockstep", bag=tmp_path / f"{ns.strip('/')}.mcap", namespace=ns,
+                domain_id=domain_id, on_started=_Together(barrier),
+                run_timeout_s=RUN_TIMEOUT_S)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            results[ns] = exc
+            barrier.abort()
+
+    with L.lease_domain() as lease:  # keeps other runs off this domain while both run
+        threads = [threading.Thread(target=run, args=(ns, sc, lease.domain_id))
+                   for ns, sc in RIGS.items()]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(RUN_TIMEOUT_S)
     print(f"two namespaced graphs: {time.monotonic() - t0:.1f} s")
 
-    for ns, (sc, _args) in RIGS.items():
-        run = read_run(procs[ns][0])
-        assert outs[ns]["domain_id"] == lease.domain_id
+    for ns, sc in RIGS.items():
+        res = results.get(ns)
+        assert isinstance(res, L.RunResult), f"{ns}: {res!r}"
+        assert res.domain_id == lease.domain_id
+        run = read_run(res.bag)
         assert run.metadata["namespace"] == ns
         # the file holds the names of the graph, every one under its namespace
         for topic, info in run.topics.items():
@@ -111,6 +128,7 @@ def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
         assert counts[T.TORQUE_COMMAND] == n and counts[T.REFERENCE] == 1
         assert counts[T.CLOCK] == n                       # its own clock only
         assert (np.diff(run.clock_ns) > 0).all() and run.clock_ns[-1] <= DURATION_S * 1e9
+        assert int(res.plant_status["steps"]) == n
         names = {s["name"] for d in run.diagnostics for s in d.statuses}
         assert names and all(name.startswith(ns.lstrip("/") + "/") for name in names), names
         # lockstep: equal to its own in-process simulation, so nothing of the other came in
