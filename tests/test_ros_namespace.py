@@ -123,21 +123,33 @@ def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
         for topic, info in run.topics.items():
             assert info.recorded_as == ns + topic, (ns, topic, info.recorded_as)
         n = sc.n_plant_steps
+        assert int(res.plant_status["steps"]) == n           # the plant ran its whole run
+        assert int(res.plant_status["missed_commands"]) == 0
         counts = {t: info.count for t, info in run.topics.items()}
-        assert counts[T.PLANT_STATE] == n + 1 and counts[T.MEASUREMENT] == n
-        assert counts[T.TORQUE_COMMAND] == n and counts[T.REFERENCE] == 1
-        assert counts[T.CLOCK] == n                       # its own clock only
-        assert (np.diff(run.clock_ns) > 0).all() and run.clock_ns[-1] <= DURATION_S * 1e9
-        assert int(res.plant_status["steps"]) == n
+        assert counts[T.REFERENCE] == 1
+        assert 0 < counts[T.CLOCK] <= n and (np.diff(run.clock_ns) > 0).all()  # its own clock
+        assert run.clock_ns[-1] <= DURATION_S * 1e9
+        want = {T.PLANT_STATE: n + 1, T.MEASUREMENT: n, T.TORQUE_COMMAND: n}
+        short = {t: (counts[t], k) for t, k in want.items() if counts[t] != k}
+        assert all(got < k for got, k in short.values()), short   # nothing foreign
+        if short:
+            # two graphs at full lockstep speed on 2 cores: a recorder (not in the loop) can
+            # fall behind, as in test_ros_graph.py::test_two_runs_at_once_do_not_see_each_other;
+            # then it must have said so
+            print(f"\n{ns}: recorded (got, of) {short}")
+            assert run_metrics(run)["messages_lost_reported"] > 0, (ns, short)
         names = {s["name"] for d in run.diagnostics for s in d.statuses}
         assert names and all(name.startswith(ns.lstrip("/") + "/") for name in names), names
-        # lockstep: equal to its own in-process simulation, so nothing of the other came in
+        # lockstep: equal to its own in-process simulation at every recorded tick, so nothing
+        # of the other graph came in
         ref = simulate(sc)
-        m = run_metrics(run)
-        for key in ("settle_1mm_ms", "overshoot_pct", "peak_u10_mm", "max_abs_torque_nm"):
-            want, got = ref.metrics[key], m[key]
-            assert (got is None and want is None) or math.isclose(
-                got, want, rel_tol=TOL, abs_tol=TOL), (ns, key, got, want)
         s = response_series(run)
-        np.testing.assert_allclose(s["q_rad"], ref.q_rad, rtol=0, atol=TOL)
-        np.testing.assert_allclose(s["tau_nm"], ref.tau_nm, rtol=0, atol=TOL)
+        k = np.round(s["t_ns"] / 1e6).astype(int)  # plant ticks of 1 ms from t = 0
+        np.testing.assert_allclose(s["q_rad"], ref.q_rad[k], rtol=0, atol=TOL)
+        np.testing.assert_allclose(s["tau_nm"], ref.tau_nm[k], rtol=0, atol=TOL)
+        if T.PLANT_STATE not in short:
+            m = run_metrics(run)
+            for key in ("settle_1mm_ms", "overshoot_pct", "peak_u10_mm", "max_abs_torque_nm"):
+                want_v, got_v = ref.metrics[key], m[key]
+                assert (got_v is None and want_v is None) or math.isclose(
+                    got_v, want_v, rel_tol=TOL, abs_tol=TOL), (ns, key, got_v, want_v)
