@@ -68,7 +68,8 @@ class RecorderConfig:
     path: str = field(default="", metadata={"doc": "output MCAP file (required)", "unit": ""})
     topics: str = field(
         default="",
-        metadata={"doc": "comma-separated topics to record (empty: all flexmpc topics)",
+        metadata={"doc": "comma-separated project topics to record, e.g. /flexmpc/measurement "
+                  "(recorded under the node's namespace and remaps; empty: all flexmpc topics)",
                   "unit": ""},
     )
     flush_period_s: float = field(
