@@ -59,6 +59,9 @@ _TIME_DOCS = {
     "simulated": "simulated time of the plant [ns from the run's start]",
     "wall": "system clock [ns since the Unix epoch]",
 }
+#: metadata record ``{project topic: its name in the file}`` (``/flexmpc/measurement`` ->
+#: ``/rig2/flexmpc/measurement`` for a graph in namespace ``/rig2``)
+TOPIC_NAMES_METADATA_NAME = "flexmpc_topics"
 LIBRARY = f"flexmpc_ros/{__version__}; {LIBRARY_IDENTIFIER}"
 DEFAULT_CHUNK_SIZE = 768 * 1024  # rosbag2 / mcap C++ default chunk size [bytes]
 _UINT64_MAX = 2**64 - 1
