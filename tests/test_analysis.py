@@ -54,10 +54,12 @@ def write_inprocess_run(path: Path, *, n: int = 400, dt_s: float = 5e-3, metadat
         bag.write(T.REFERENCE, M.joint_state(0, T.COMMAND_NAMES, [0.5]), 0)
         for k in range(n):
             ns = int(round(t[k] * 1e9))
-            bag.write(T.MEASUREMENT, M.joint_state(ns, T.MEASUREMENT_NAMES, [q[k], u10[k]]), ns)
+            bag.write(T.MEASUREMENT,
+                      M.joint_state(ns, T.MEASUREMENT_NAMES, [q[k], u10[k], 0.5 * u10[k]]), ns)
             if with_plant_state:
                 pos = np.zeros(len(T.PLANT_STATE_NAMES))
-                pos[0], pos[T.PLANT_STATE_NAMES.index("u10_local")] = q[k], u10[k]
+                pos[0], pos[T.PLANT_STATE_NAMES.index("u10_erls")] = q[k], u10[k]
+                pos[T.PLANT_STATE_NAMES.index("u10_chord")] = 0.5 * u10[k]
                 eff = np.zeros(len(T.PLANT_STATE_NAMES))
                 eff[0] = tau[k]
                 bag.write(T.PLANT_STATE, M.joint_state(ns, T.PLANT_STATE_NAMES, pos, pos, eff), ns)
@@ -90,8 +92,8 @@ def write_realtime_run(path: Path, *, diag_values=None) -> dict:
                 continue
             ns = t0 + k * MS
             if k not in drop_meas:
-                bag.write(T.MEASUREMENT, M.joint_state(ns, T.MEASUREMENT_NAMES, [q[k], u10[k]]),
-                          ns + 50_000)
+                y = [q[k], u10[k], 0.5 * u10[k]]
+                bag.write(T.MEASUREMENT, M.joint_state(ns, T.MEASUREMENT_NAMES, y), ns + 50_000)
                 lat = 1500 if k in (60, 61) else 300  # [us]
                 latency_us.append(lat)
                 bag.write(T.TORQUE_COMMAND, M.joint_state(ns, T.COMMAND_NAMES, effort=[tau[k]]),

@@ -159,7 +159,7 @@ def test_constructor_rejects_unsuitable_systems():
                           output_names=sys.output_names)
     with pytest.raises(ValueError, match="1 input"):
         MpcController(two_in)
-    with pytest.raises(ValueError, match="no output named 'u10_local'"):
+    with pytest.raises(ValueError, match="no output named 'u10_erls'"):
         MpcController(toy_system(outputs=("q", "defl")))
 
 

@@ -337,7 +337,7 @@ def test_plant_model_observer_converges(disturbance):
     sys = _plant_linear_model()
     obs = KalmanObserver(sys, ObserverConfig(disturbance=disturbance))
     assert obs.spectral_radius < obs.config.convergence_radius
-    expected = {"none": (), "input": ("d_tau",), "output": ("d_u10_local",)}[disturbance]
+    expected = {"none": (), "input": ("d_tau",), "output": ("d_u10_erls",)}[disturbance]
     assert obs.disturbance_names == expected
     x = np.zeros(sys.nstates)
     for k in range(20):  # 5 N m for 3 ms, then 17 ms of free vibration (spec Section 4.1)

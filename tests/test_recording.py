@@ -349,7 +349,7 @@ def _write_small(path: Path, n: int = 50) -> list[dict]:
             bag.add_topic(topic, ty)
         for k in range(n):
             ns = 1_000_000 * k
-            m = M.joint_state(ns, T.MEASUREMENT_NAMES, [0.01 * k, 1e-5 * k])
+            m = M.joint_state(ns, T.MEASUREMENT_NAMES, [0.01 * k, 1e-5 * k, 5e-6 * k])
             bag.write(T.MEASUREMENT, m, log_time_ns=ns + 250_000, publish_time_ns=ns + 100_000)
             sent.append(m)
         bag.write(T.DIAGNOSTICS, M.diagnostic_array(5, [{"name": "plant", "values": {"a": 1}}]),
@@ -412,7 +412,7 @@ def test_round_trip_with_official_reader(tmp_path):
     js = run.joint(T.MEASUREMENT)
     assert not run.truncated and run.decode_errors == 0
     np.testing.assert_array_equal(js.position, np.array([m["position"] for m in sent]))
-    assert np.all(np.isnan(js.velocity)) and js.velocity.shape == (len(sent), 2)
+    assert np.all(np.isnan(js.velocity)) and js.velocity.shape == (len(sent), 3)
     assert run.metadata["perturb"] == {"L1": 0.8}
     assert run.diagnostics[0].statuses[0]["values"] == {"a": "1"}
     assert run.clock_ns.tolist() == [9]
@@ -528,11 +528,11 @@ def test_truncated_after_flush_is_readable(tmp_path):
     bag = BagWriter(p)  # default chunk size: nothing reaches the disk before a flush
     bag.add_run_metadata({"controller": "pid"})
     for k in range(300):
-        bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0]), k)
+        bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0, 0.0]), k)
     bag.flush()
     flushed = p.stat().st_size
     for k in range(300, 400):
-        bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0]), k)
+        bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0, 0.0]), k)
     bag.close()
     data = p.read_bytes()
     cut = tmp_path / "cut.mcap"
@@ -580,12 +580,12 @@ bag = BagWriter(sys.argv[1])
 bag.add_run_metadata({"controller": "mpc"})
 k = 0
 for k in range(2000):
-    bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0]), k)
+    bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0, 0.0]), k)
 bag.flush()
 print("flushed", flush=True)
 while True:  # keeps writing (unflushed) until killed
     k += 1
-    bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0]), k)
+    bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0, 0.0]), k)
     if k % 1000 == 0:
         time.sleep(0.001)
 """

@@ -110,7 +110,7 @@ def test_wrong_sizes_and_names_are_refused():
 
 @pytest.mark.parametrize("cut", [0, 3, 8, 13, 20, 30])
 def test_truncated_or_garbage_bytes_raise_cdr_error(cut):
-    data = JointStateCodec(T.MEASUREMENT_NAMES).encode(5, [1.0, 2.0])
+    data = JointStateCodec(T.MEASUREMENT_NAMES).encode(5, [1.0, 2.0, 3.0])
     with pytest.raises(CdrError):
         decode_joint_state(data[:cut] if cut else b"\x00\x00\x00\x00garbage")
     with pytest.raises((CdrError, IndexError)):

@@ -138,7 +138,7 @@ def _publish_measurements(graph, rec_proc, n: int, period_s=0.001):
     t0 = time.perf_counter()
     sent = []
     for k in range(n):
-        pub.publish(c.encode(k * 1_000_000, [float(k), 0.0]))
+        pub.publish(c.encode(k * 1_000_000, [float(k), 0.0, 0.0]))
         sent.append(time.perf_counter())
         while time.perf_counter() < t0 + (k + 1) * period_s:
             pass

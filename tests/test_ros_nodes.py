@@ -55,7 +55,7 @@ def test_observer_lockstep_waits_for_the_previous_command(ctx):
     node = ObserverNode(context=ctx, start_parameter_services=False)
     est = _capture(node, "pub_est")
     ref = build_blocks(Scenario(), with_plant=False)
-    ys = [np.array([0.001 * k, 1e-5 * k]) for k in range(4)]
+    ys = [np.array([0.001 * k, 1e-5 * k, 3e-6 * k]) for k in range(4)]   # [q, erls, chord]
     us = [0.5, -0.25, 1.0]
     try:
         node._on_measurement(MEAS.encode(0, ys[0]))             # first: no command needed
@@ -68,9 +68,9 @@ def test_observer_lockstep_waits_for_the_previous_command(ctx):
         node._on_measurement(MEAS.encode(2_000_000, ys[2]))     # command already there
         assert len(est) == 3
         # the same estimates as the in-process loop
-        ref.observer.step(ys[0], 0.0)
-        ref.observer.step(ys[1], us[0])
-        ref.observer.step(ys[2], us[1])
+        ref.observer.step(ys[0][:2], 0.0)          # the observer uses [q, u10_erls]
+        ref.observer.step(ys[1][:2], us[0])
+        ref.observer.step(ys[2][:2], us[1])
         nominal = ErlsModel(ref.scenario.model)
         want = content.state_estimate(2_000_000, nominal, ref.observer)
         np.testing.assert_array_equal(est[-1].position, want["position"])
@@ -80,7 +80,7 @@ def test_observer_lockstep_waits_for_the_previous_command(ctx):
         node._on_measurement(MEAS.encode(1_000_000, ys[1]))
         assert node.n_dropped == 1 and len(est) == 3
         node.take_command(CMD.encode(2_000_000, None, None, [0.0]))
-        node._on_measurement(MEAS.encode(3_000_000, [math.nan, 0.0]))
+        node._on_measurement(MEAS.encode(3_000_000, [math.nan, 0.0, 0.0]))
         assert len(est) == 4 and node.n_invalid == 1 and node.observer.n_predict_only == 1
         assert np.all(np.isfinite(est[-1].position)) and np.all(np.isfinite(est[-1].velocity))
         # wrong names or sizes, undecodable bytes: refused, no step, no estimate
@@ -108,8 +108,8 @@ def test_observer_sync_timeout_uses_the_newest_command(ctx):
                         parameter_overrides=[Parameter("sync_timeout_s", value=0.01)])
     est = _capture(node, "pub_est")
     try:
-        node._on_measurement(MEAS.encode(0, [0.0, 0.0]))
-        node._on_measurement(MEAS.encode(1_000_000, [0.0, 0.0]))
+        node._on_measurement(MEAS.encode(0, [0.0, 0.0, 0.0]))
+        node._on_measurement(MEAS.encode(1_000_000, [0.0, 0.0, 0.0]))
         assert node.pending is not None
         time.sleep(0.02)
         node._on_timer()
@@ -132,7 +132,7 @@ def test_realtime_observer_acquires_the_crank_angle_from_its_first_measurement(c
     try:
         q_at, dq_at = [], []
         for _ in range(3):
-            node._on_measurement(MEAS.encode(time.time_ns(), [0.3, 0.0]))
+            node._on_measurement(MEAS.encode(time.time_ns(), [0.3, 0.0, 0.0]))
             q_at.append(est[-1].position[0])
             dq_at.append(est[-1].velocity[0])
         assert np.all(np.abs(np.array(q_at) - 0.3) < 1e-3), q_at
@@ -155,7 +155,7 @@ def test_mpc_node_answers_like_the_inprocess_loop_and_guards_inputs(ctx):
     nominal = ErlsModel(blocks.scenario.model)
     est_codec = JointStateCodec(content.state_estimate_names(nominal, blocks.observer))
     try:
-        y = np.array([0.0, 0.0])
+        y = np.array([0.0, 0.0, 0.0])
         loop.command(y, 0.5)  # steps the reference observer too
         msg = content.state_estimate(0, nominal, blocks.observer)
         data = est_codec.encode(0, msg["position"], msg["velocity"])
@@ -287,11 +287,11 @@ def test_pid_node_matches_the_inprocess_pid_and_guards_inputs(ctx):
     try:
         _reference(node, 0.5)
         for k, q in enumerate([0.0, 0.01, 0.03]):
-            node.take_input(MEAS.encode(k * 1_000_000, [q, 0.0]))
+            node.take_input(MEAS.encode(k * 1_000_000, [q, 0.0, 0.0]))
             assert cmds[-1].effort[0] == ref.step(0.5, q, 1e-3)
         node.take_input(JointStateCodec(("crank",)).encode(9, [0.1]))   # wrong names
         assert cmds[-1].effort[0] == 0.0 and node.n_invalid == 1
-        node.take_input(MEAS.encode(10, [math.nan, 0.0]))                # PID holds its output
+        node.take_input(MEAS.encode(10, [math.nan, 0.0, 0.0]))                # PID holds its output
         assert cmds[-1].effort[0] == ref.last_output_nm and node.pid.n_invalid_inputs == 1
     finally:
         node.destroy_node()

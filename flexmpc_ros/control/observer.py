@@ -383,7 +383,8 @@ class KalmanObserver:
     Parameters
     ----------
     sys : LinearSystem
-        Discrete plant model (``dt_s`` set), outputs named ``"q"`` and/or a u10 (``"u10_erls"``, ``"u10_chord"``, ``"u10_local"``).
+        Discrete plant model (``dt_s`` set), outputs named ``"q"`` and/or a u10
+        (``"u10_erls"``, ``"u10_chord"``, ``"u10_local"``).
     config : ObserverConfig
         Noise model and disturbance model.
 

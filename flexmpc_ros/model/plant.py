@@ -163,10 +163,12 @@ class PlantEmulator:
     def integrator(self) -> FrozenTangentIntegrator:
         return self.integrators[self.chart]
 
-    def _outputs_of(self, x: np.ndarray) -> np.ndarray:
-        """``[q_encoder, u10_local, u9_local, u10_erls, u10_chord]`` at ``x`` (numpy path)."""
-        q, erls, chord = self.model.outputs(x)
-        u9l, u10l = self.model.midspan_local(x)
+    def _outputs_of(self, x: np.ndarray, model: ErlsModel | None = None) -> np.ndarray:
+        """``[q_encoder, u10_local, u9_local, u10_erls, u10_chord]`` at ``x`` (numpy path),
+        ``x`` in the chart of ``model`` (default: the current one)."""
+        model = model or self.model
+        q, erls, chord = model.outputs(x)
+        u9l, u10l = model.midspan_local(x)
         return np.array([q, u10l, u9l, erls, chord])
 
     def _set_true_outputs(self, y5: np.ndarray) -> None:
@@ -233,43 +235,45 @@ class PlantEmulator:
             raise ValueError(f"dt_s must be a positive number, got {dt_s!r}")
         tau = self.applied_torque(float(tau_cmd_nm))
         integ = self.integrator
+        chart, model = self.chart, self.model
         try:
             x_new = integ.step(self.x, tau, dt_s)
             y = integ.last_outputs      # the compiled step checked the range and has them
             if y is None:
-                self.model.angles(x_new[-1])
-                y = self._outputs_of(x_new)
+                model.angles(x_new[-1])
+                y = self._outputs_of(x_new, model)
+            x_src = x_new
+            if self._switch is not None and self._switch.target(chart, x_new[-1]) != chart:
+                chart = self._switch.target(chart, x_new[-1])
+                x_new, acc = self._in_chart(chart, x_new, self.x, dt_s)
+                model = self.models[chart]
+                y = self._outputs_of(x_new, model)
         except (DeadPointError, FloatingPointError, np.linalg.LinAlgError) as exc:
             raise PlantFault(f"plant left its valid range at t = {self.t_s:.4f} s: {exc}") from exc
-        x_prev = self.x
+        if chart != self.chart:
+            src = self.model
+            self.last_chart_switch = ChartSwitchRecord(
+                self.t_s + dt_s, self.chart, chart,
+                src.kinetic_energy(x_src) + src.elastic_energy(x_src),
+                model.kinetic_energy(x_new) + model.elastic_energy(x_new))
+            self.chart = chart
+            self.integrator.set_history(acc)
+            self.n_chart_switches += 1
         self.x = x_new
         self.t_s += dt_s
         self.last_tau_applied_nm = tau
-        if self._switch is not None:
-            target = self._switch.target(self.chart, x_new[-1])
-            if target != self.chart:
-                self._change_chart(target, x_prev, dt_s)
-                y = None
-        self._set_true_outputs(self._outputs_of(self.x) if y is None else y)
+        self._set_true_outputs(y)
         self._y = self._noisy(self._y_true)
         return self._y.copy()
 
-    def _change_chart(self, target: str, x_prev: np.ndarray, dt_s: float) -> None:
-        """Write the state in chart ``target``; the new integrator's history (the mean
-        acceleration of the period just done) is the change of the mapped velocities."""
+    def _in_chart(self, target: str, x_end: np.ndarray, x_start: np.ndarray, dt_s: float):
+        """The period's end state written in chart ``target``, and the new integrator's
+        history there (the mean acceleration of the period: the change of the mapped
+        velocities)."""
         src, dst = self.model, self.models[target]
-        try:
-            x_new = chart_map(src, dst, self.x)
-            v_prev = chart_map(src, dst, x_prev)[:dst.ndof]
-        except DeadPointError as exc:
-            raise PlantFault(f"plant left its valid range at t = {self.t_s:.4f} s: {exc}") from exc
-        e_src = src.kinetic_energy(self.x) + src.elastic_energy(self.x)
-        e_dst = dst.kinetic_energy(x_new) + dst.elastic_energy(x_new)
-        self.last_chart_switch = ChartSwitchRecord(self.t_s, self.chart, target, e_src, e_dst)
-        self.chart = target
-        self.integrator.set_history((x_new[:dst.ndof] - v_prev) / dt_s)
-        self.x = x_new
-        self.n_chart_switches += 1
+        x_new = chart_map(src, dst, x_end)
+        v_prev = chart_map(src, dst, x_start)[:dst.ndof]
+        return x_new, (x_new[:dst.ndof] - v_prev) / dt_s
 
     def snapshot(self) -> PlantSnapshot:
         """The true state now, with its chart and outputs (for records and analysis)."""

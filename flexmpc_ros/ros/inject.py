@@ -300,7 +300,7 @@ class _Watcher:
             good = JointStateCodec(T.MEASUREMENT_NAMES)
             return (good.encode(stamp, []),                                     # wrong size
                     JointStateCodec(("crank", "elbow")).encode(stamp, [0.1, 0.0]),  # names
-                    good.encode(stamp - 1_000_000_000, [math.nan, math.nan]),   # 1 s old
+                    good.encode(stamp - 1_000_000_000, [math.nan] * 3),         # 1 s old
                     malformed)
         good = JointStateCodec(T.COMMAND_NAMES)
         bad_name = JointStateCodec(("elbow",))

@@ -226,7 +226,7 @@ class ObserverNode(FlexNode):
             self.n_dropped += 1
             return
         y = np.array(m.position[self._rows], dtype=float)    # [q, the vibration output used]
-        tau = float(m.effort[0]) if m.effort.shape[0] == 2 else math.nan
+        tau = float(m.effort[0]) if m.effort.shape[0] == len(T.MEASUREMENT_NAMES) else math.nan
         if self.realtime and (wall_ns() - stamp) * 1e-9 > self.cfg.stale_after_s:
             self.n_stale += 1
             y = None

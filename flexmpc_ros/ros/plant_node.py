@@ -376,7 +376,7 @@ class PlantNode(FlexNode):
                 y[1:] = math.nan
         # effort: the torque in force at the crank now (the held command or the watchdog's),
         # none at the follower; the controller's move limit acts on it (controller_node)
-        self.pub_meas.publish(self.meas_codec.encode(stamp_ns, y, None, (self.u, 0.0)))
+        self.pub_meas.publish(self.meas_codec.encode(stamp_ns, y, None, (self.u, 0.0, 0.0)))
         self.stamp_tick[stamp_ns] = tick
         if len(self.stamp_tick) > 4096:
             self.stamp_tick.popitem(last=False)

@@ -137,7 +137,12 @@ def replay_offline(path, through: str, out, *, controller_configs=None) -> dict:
     order = np.argsort(meas.stamp_ns, kind="stable")
     m_stamp = meas.stamp_ns[order]
     i_q = meas.index("crank") if meas.has("crank") else 0
-    i_u = meas.index("follower_midspan") if meas.has("follower_midspan") else 1
+    # the vibration output the scenario's observer uses (recordings before the two outputs
+    # carry one, follower_midspan)
+    name = T.MEASUREMENT_NAMES[sc.measured_index]
+    if not meas.has(name):
+        name = "follower_midspan"
+    i_u = meas.index(name) if meas.has(name) else 1
     y_all = np.column_stack([meas.position[order, i_q], meas.position[order, i_u]])
 
     cmd = run.joint(T.TORQUE_COMMAND)
