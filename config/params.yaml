@@ -44,6 +44,7 @@
     mode: "lockstep"
     control_dt_s: 0.001
     q0_rad: 0.0
+    vibration_output: "u10_erls"
     model.E: 210000000000.0
     model.J: 1.1102e-10
     model.A: 3.6e-05
@@ -75,6 +76,7 @@
     control_dt_s: 0.001
     q0_rad: 0.0
     tau_max_nm: 5.0
+    vibration_output: "u10_erls"
     model.E: 210000000000.0
     model.J: 1.1102e-10
     model.A: 3.6e-05
@@ -103,7 +105,7 @@
     mpc.hc: 5
     mpc.w_q: 1.0
     mpc.w_u10: 1000.0
-    mpc.w_dtau: 0.25
+    mpc.w_dtau: 0.1
     mpc.w_tau: 0.0
     mpc.tau_max_nm: 5.0
     mpc.dtau_max_nm: 5.0
@@ -131,10 +133,10 @@
     mpc.qp_variables: "levels"
     mpc.terminal_cost: "lqr_moves"
     mpc.terminal_scale: 1.0
-    mpc.terminal_r: 200.0
+    mpc.terminal_r: 400.0
     mpc.n_plant_states: 0
     mpc.q_output: "q"
-    mpc.u10_output: "u10_local"
+    mpc.u10_output: "u10_erls"
     use_sim_time: true
 /**/pid:
   ros__parameters:

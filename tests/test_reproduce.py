@@ -249,12 +249,17 @@ def test_q_error_pct_and_crossing():
 
 def test_observer_started_at_the_true_state_stays_close():
     """Invariance: a prior equal to the true state (scale 1) leaves only the linearization
-    error, far below the -1.3 start's initial error."""
+    error, far below the -1.3 start's initial error. Measured on u10_chord, whose map from the
+    state is linear to 1e-8 here; u10_erls is not (its second-order term in the hub wind-up
+    is about 1 % of its peak), and the observer's linear output map turns that into errors of
+    the nodal states (docs/model.md)."""
     from flexmpc_ros.sim.studies import impulse_response
 
     res = impulse_response(PlantParams(), 5.0, 3e-3, 0.05, 0.0)
-    exact = S.observer_study(res.t_s, res.tau_nm, res.x_nonlinear, PlantParams(), x0_scale=1.0)
-    flipped = S.observer_study(res.t_s, res.tau_nm, res.x_nonlinear, PlantParams())
+    exact = S.observer_study(res.t_s, res.tau_nm, res.x_nonlinear, PlantParams(), x0_scale=1.0,
+                             vibration="u10_chord")
+    flipped = S.observer_study(res.t_s, res.tau_nm, res.x_nonlinear, PlantParams(),
+                               vibration="u10_chord")
     for name in ("u1", "u12"):
         e = exact["signals"][name]
         assert e["err_pct_initial"] < TOL["observer_exact_start_pct"], name

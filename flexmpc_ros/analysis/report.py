@@ -20,7 +20,7 @@ import numpy as np
 
 from flexmpc_ros.analysis import studies as S
 from flexmpc_ros.analysis.plots import plot_runs, plot_series
-from flexmpc_ros.sim.metrics import PAPER_TABLE2, format_table, format_tables
+from flexmpc_ros.sim.metrics import CHORD_PREFIX, PAPER_TABLE2, format_table, format_tables
 
 #: Study keys of ``report.json["studies"]``, in report order.
 STUDY_KEYS = ("model_accuracy", "observer", "nominal_mpc", "robustness", "tuning",
@@ -70,7 +70,8 @@ def null_is_documented(path) -> bool:
     keys = [p for p in path if isinstance(p, str)]
     if not keys:
         return False
-    return keys[-1] in NULLABLE_KEYS or any(k in NULLABLE_PARENTS for k in keys[:-1])
+    last = keys[-1].removeprefix(CHORD_PREFIX)      # the chord block's figures: same meaning
+    return last in NULLABLE_KEYS or any(k in NULLABLE_PARENTS for k in keys[:-1])
 
 #: "A few milliseconds" of the observer target, made a number [ms].
 OBSERVER_FEW_MS = 10.0

@@ -350,7 +350,8 @@ def settle_time_s(t_s, err, threshold: float) -> float | None:
 
 
 def observer_study(t_s, tau_nm, x_true, params: PlantParams, q0_rad: float = 0.0,
-                   t0_s: float = OBSERVER_T0_S, x0_scale: float = OBSERVER_X0_SCALE) -> dict:
+                   t0_s: float = OBSERVER_T0_S, x0_scale: float = OBSERVER_X0_SCALE,
+                   vibration: str = "u10_erls") -> dict:
     r"""The Kalman observer of scenario S0 on the nonlinear plant's free response.
 
     The observer (nominal model linearized at ``q0``, ZOH at 1 ms, the S0 observer settings)
@@ -387,7 +388,7 @@ def observer_study(t_s, tau_nm, x_true, params: PlantParams, q0_rad: float = 0.0
     """
     from dataclasses import asdict
 
-    sc = Scenario(q0_rad=q0_rad)
+    sc = Scenario(q0_rad=q0_rad, vibration_output=vibration)
     sys = controller_model(sc)
     model = ErlsModel(params)
     if tuple(sys.state_names) != tuple(model.state_names):
@@ -416,19 +417,19 @@ def observer_study(t_s, tau_nm, x_true, params: PlantParams, q0_rad: float = 0.0
     xh = np.empty((K, n_aug))
     y_true = np.empty(K)
     for j, k in enumerate(range(k0, t.size)):
-        y = model.outputs(x_true[k])[:2]          # [q_encoder, u10_erls]
+        y = model.outputs(x_true[k])[[0, sc.measured_index]]    # [q_encoder, vibration]
         y_true[j] = y[1]
         xh[j] = obs.step(y, tau_nm[k - 1] if k > 0 else 0.0)
     tk = t[k0:] - t[k0]
     y_hat = xh @ obs.augmented.C.T + 0.0  # D u is zero for the mid-span output
-    iu = sys.output_index("u10_erls")
+    iu = sys.output_index(vibration)
     short_s = min(OBSERVER_SHORT_WINDOW_S, float(tk[-1]))
     short = tk <= short_s + 1e-12
     tail = short & (tk >= 0.5 * short_s)
     final = tk >= 0.9 * tk[-1]
     signals = {}
-    for name in OBSERVER_SIGNALS:
-        if name == "u10_erls":
+    for name in OBSERVER_SIGNALS[:-1] + (vibration,):
+        if name == vibration:                    # the measured vibration output
             true, est = y_true, y_hat[:, iu]
         else:
             i = sys.state_index(name)
