@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 
 # the editable install has no data files: `ament register` writes the ament index entry,
 # share/flexmpc_ros and the lib/flexmpc_ros launchers into .venv (flexmpc_ros/ros/ament.py)
-$(STAMP): pyproject.toml setup.py package.xml
+$(STAMP): pyproject.toml setup.py package.xml config/params.yaml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'

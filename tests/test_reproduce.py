@@ -14,7 +14,7 @@ from flexmpc_ros.analysis import studies as S
 from flexmpc_ros.cli import main
 from flexmpc_ros.commands.reproduce import ProgressBar, run_jobs
 from flexmpc_ros.params import PlantParams
-from flexmpc_ros.sim.metrics import METRIC_KEYS, PAPER_TABLE2
+from flexmpc_ros.sim.metrics import CHORD_KEYS, CHORD_PREFIX, METRIC_KEYS, PAPER_TABLE2
 
 TOL = {
     "exact": 1e-12,  # numbers copied from one place of the report to another
@@ -98,9 +98,10 @@ def test_quick_report_json_contract(quick_report):
             assert math.isfinite(v), path
     assert n_numbers > 300
     # every run's metrics has every metric key
+    keys = set(METRIC_KEYS) | {CHORD_PREFIX + k for k in CHORD_KEYS}
     for key, run in doc["runs"].items():
         if "metrics" in run:
-            assert set(run["metrics"]) == set(METRIC_KEYS), key
+            assert set(run["metrics"]) == keys, key
     rb = doc["studies"]["robustness"]
     assert set(rb["cases"]) == set(ROBUST_CASES)
     assert rb["all_stable"] == all(c["metrics"]["stable"] for c in rb["cases"].values())

@@ -99,7 +99,7 @@ def test_lockstep_mpc_equals_inprocess(lockstep_mpc):
     _compare_metrics(run_metrics(run), ref.metrics)
     s = response_series(run)
     np.testing.assert_allclose(s["q_rad"], ref.q_rad, rtol=0, atol=TOL["series"])
-    np.testing.assert_allclose(s["u10_m"], ref.u10_local_m, rtol=0, atol=TOL["series"])
+    np.testing.assert_allclose(s["u10_m"], ref.u10_erls_m, rtol=0, atol=TOL["series"])
     np.testing.assert_allclose(s["tau_nm"], ref.tau_nm, rtol=0, atol=TOL["series"])
     cmd = run.joint(T.TORQUE_COMMAND)
     o = np.argsort(cmd.stamp_ns)

@@ -135,11 +135,13 @@ def test_realtime_observer_acquires_the_crank_angle_from_its_first_measurement(c
             node._on_measurement(MEAS.encode(time.time_ns(), [0.3, 0.0, 0.0]))
             q_at.append(est[-1].position[0])
             dq_at.append(est[-1].velocity[0])
-        assert np.all(np.abs(np.array(q_at) - 0.3) < 1e-3), q_at
         if acquire:
+            assert np.all(np.abs(np.array(q_at) - 0.3) < 1e-3), q_at
             assert node.acquired_q == 0.3
             assert np.all(np.abs(dq_at) < 1e-6), dq_at
         else:
+            # the first corrections pull q most of the way (0.284 rad measured) with a rate
+            assert np.all(np.abs(np.array(q_at) - 0.3) < 0.05), q_at
             assert node.acquired_q is None and np.max(np.abs(dq_at)) > 1.0, dq_at
     finally:
         node.destroy_node()
@@ -268,6 +270,8 @@ def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_comma
         t8 = estimate(t6)                                      # t7 late: within 1 of t6 and t7
         assert abs(t8 - t6) <= 1.0 + 1e-9 and abs(t8 - t7) <= 1.0 + 1e-9, (t6, t7, t8)
         assert node.n_resumes == 0
+        t8 = estimate(0.0)                     # the watchdog's zero again: room below 5 N m
+        assert 0.0 < t8 <= 1.0 + 1e-9, t8
         # after a gap in the estimates our last command is too old to be applied: only the
         # plant's torque bounds the move (t8 + 1.5 reported: up to t8 + 2.5, not t8 + 1)
         time.sleep(0.12)
