@@ -18,6 +18,7 @@ COMMANDS = {
     "run": "flexmpc_ros.commands.run",
     "replay": "flexmpc_ros.commands.replay",
     "reproduce": "flexmpc_ros.commands.reproduce",
+    "sweep": "flexmpc_ros.commands.sweep",
     "bench": "flexmpc_ros.commands.bench",
     "demo": "flexmpc_ros.commands.demo",
 }

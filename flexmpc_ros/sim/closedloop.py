@@ -90,6 +90,10 @@ class Scenario:
     observer: ObserverConfig | None = None
     pid: PidConfig | None = None
     observer_x0_scale: float | None = None
+    #: Finite elements per link of the true plant (crank, coupler, follower); None: the
+    #: model's mesh. The controller always knows ``model``'s mesh, so a finer plant mesh adds
+    #: the unmodelled higher modes.
+    plant_mesh: tuple[int, int, int] | None = None
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -109,6 +113,8 @@ class Scenario:
                 )
             if not factor > 0:
                 raise ValueError(f"perturbation factor for {name} must be positive, got {factor}")
+        if self.plant_mesh is not None:
+            self.plant_params()  # PlantParams validates the element counts
 
     @property
     def ticks_per_control(self) -> int:
@@ -125,7 +131,15 @@ class Scenario:
     def plant_params(self) -> PlantParams:
         """The true plant: the nominal model with the perturbations applied."""
         factors = {k: v for k, v in self.perturb if k != "torque_gain"}
-        return self.model.scaled(**factors) if factors else self.model
+        params = self.model.scaled(**factors) if factors else self.model
+        if self.plant_mesh is not None:
+            if len(self.plant_mesh) != 3:
+                raise ValueError(f"plant_mesh must be (crank, coupler, follower) element counts, "
+                                 f"got {self.plant_mesh!r}")
+            crank, coupler, follower = (int(n) for n in self.plant_mesh)
+            params = replace(params, n_el_crank=crank, n_el_coupler=coupler,
+                             n_el_follower=follower)
+        return params
 
     def actuator(self) -> ActuatorSensorConfig:
         gain = dict(self.perturb).get("torque_gain", 1.0)
@@ -166,6 +180,8 @@ class Scenario:
             "seed": self.seed,
             "tau_max_nm": self.tau_max_nm,
         }
+        if self.plant_mesh is not None:
+            d["plant_mesh"] = list(self.plant_mesh)
         if self.controller == "mpc":
             m = self.mpc_config()
             d.update(hp=m.hp, hc=m.hc, mpc=asdict(m), observer=asdict(self.observer_config()))

@@ -1,0 +1,120 @@
+"""Running a study's missing points on ``dask.distributed``.
+
+:func:`dask_client` gives a client of an embedded :class:`distributed.LocalCluster` (one
+single-threaded worker process per core: the closed loop is Python and numba code that holds
+the GIL between kernel calls) or of an existing cluster at ``tcp://HOST:PORT``.
+:func:`run_points` submits every point the store lacks, under the task key
+``flexmpc-point-<key>``, and stores each result on the client as it arrives, so results reach
+the disk of the machine that runs the sweep whatever the cluster's file systems. Dask
+recomputes the tasks of a worker that dies (up to ``distributed.scheduler.allowed-failures``
+times per task); a client that dies leaves the stored results, and the next run submits the
+rest.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+from flexmpc_ros.studies.evaluate import evaluate
+from flexmpc_ros.studies.points import Point
+from flexmpc_ros.studies.store import ResultStore
+
+#: Seconds to wait for an existing scheduler to answer.
+CONNECT_TIMEOUT_S = 20.0
+#: Dask task key of a point.
+TASK_PREFIX = "flexmpc-point-"
+
+
+class PointFailed(RuntimeError):
+    """A point's simulation raised; the message names the point."""
+
+
+@dataclass
+class RunStats:
+    """What one run of a study did."""
+
+    n_points: int
+    n_stored_before: int
+    n_computed: int
+    wall_s: float
+    n_workers: int
+    scheduler: str
+
+    @property
+    def rate_per_s(self) -> float:
+        return self.n_computed / self.wall_s if self.wall_s > 0 else 0.0
+
+
+@contextmanager
+def dask_client(scheduler: str | None = None, n_workers: int | None = None):
+    """A ``distributed.Client``: of ``scheduler`` (``tcp://HOST:PORT``) if given, else of a
+    new LocalCluster of ``n_workers`` processes (default: one per CPU) closed on exit."""
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        try:
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        except OSError as exc:
+            raise ConnectionError(f"--scheduler {scheduler}: cannot connect: {exc}") from exc
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    n = n_workers or os.cpu_count() or 1
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+            Client(cluster) as client:
+        yield client
+
+
+def _progress(total: int, initial: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="pt", file=sys.stderr,
+                disable=not enabled, dynamic_ncols=True, smoothing=0.1)
+
+
+def run_points(points: list[Point], store: ResultStore, client, *, desc: str = "sweep",
+               progress: bool = True, on_result=None) -> RunStats:
+    """Compute the points of ``points`` missing from ``store`` on ``client``'s cluster.
+
+    Each result is added to ``store`` as its task finishes (then ``on_result(point, row)``
+    is called, if given). A point whose simulation raises stops the run with
+    :class:`PointFailed` naming it, after the other tasks are cancelled; what completed stays
+    stored.
+    """
+    from distributed import as_completed
+
+    t0 = time.perf_counter()
+    missing = [p for p in points if p.key not in store]
+    n_before = len(points) - len(missing)
+    info = client.scheduler_info()
+    n_workers = len(info.get("workers", {}))
+    bar = _progress(len(points), n_before, desc, progress)
+    by_key = {TASK_PREFIX + p.key: p for p in missing}
+    futures = [client.submit(evaluate, p.scenario, key=TASK_PREFIX + p.key, pure=False)
+               for p in missing]
+    try:
+        for fut in as_completed(futures):
+            p = by_key[fut.key]
+            if fut.status == "error":
+                exc = fut.exception()
+                raise PointFailed(f"{p.origin} (key {p.key}) failed: {exc!r}") from exc
+            row = fut.result()
+            store.add(p.key, row)
+            fut.release()
+            bar.update(1)
+            if on_result is not None:
+                on_result(p, row)
+    except BaseException:
+        client.cancel(futures)
+        raise
+    finally:
+        bar.close()
+    return RunStats(len(points), n_before, len(missing), time.perf_counter() - t0, n_workers,
+                    info.get("address", ""))

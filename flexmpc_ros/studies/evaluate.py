@@ -1,0 +1,69 @@
+"""One study point: the in-process closed loop, reduced to one row of the study's table.
+
+:func:`evaluate` runs on a Dask worker; it takes the scenario and returns plain numbers, so
+what travels back to the client is a few hundred bytes, not the logged series.
+"""
+from __future__ import annotations
+
+import os
+import socket
+import time
+
+import numpy as np
+
+from flexmpc_ros.sim.closedloop import Scenario, simulate
+from flexmpc_ros.sim.metrics import METRIC_KEYS
+
+#: The result columns of a row, in table order (inputs come before them).
+RESULT_COLUMNS = METRIC_KEYS + (
+    "fault",
+    "max_abs_tau_cmd_nm",
+    "qp_iterations_median",
+    "qp_iterations_max",
+    "qp_solve_time_median_us",
+    "qp_solve_time_p99_us",
+    "qp_fallbacks",
+    "qp_solved_fraction",
+    "cpu_s",
+    "wall_s",
+    "worker",
+)
+
+
+def evaluate(scenario: Scenario) -> dict:
+    """Simulate ``scenario``; return the row of :data:`RESULT_COLUMNS`.
+
+    The metrics are :func:`flexmpc_ros.sim.metrics.compute_metrics`' (Table 2 and the
+    stability verdict; a plant fault counts as unstable); the QP figures are over every
+    control period (None for the PID and the open loop); ``cpu_s`` and ``wall_s`` are this
+    process's CPU and wall time for the point; ``worker`` is ``host:pid``.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = simulate(scenario)
+    row = {k: res.metrics.get(k) for k in METRIC_KEYS}
+    for k, v in row.items():
+        if isinstance(v, (float, np.floating)):
+            row[k] = float(v) if np.isfinite(v) else None
+    row["stable"] = bool(row["stable"])
+    row["fault"] = res.fault
+    row["max_abs_tau_cmd_nm"] = float(np.max(np.abs(res.tau_cmd_nm))) if res.tau_cmd_nm.size \
+        else 0.0
+    its = res.qp_iterations
+    if its is not None and len(its):
+        n_ok = sum(1 for s in res.qp_status if "solved" in str(s).lower())
+        row.update(
+            qp_iterations_median=float(np.median(its)),
+            qp_iterations_max=int(np.max(its)),
+            qp_solve_time_median_us=float(np.median(res.qp_solve_time_s) * 1e6),
+            qp_solve_time_p99_us=float(np.percentile(res.qp_solve_time_s, 99) * 1e6),
+            qp_fallbacks=int(res.n_fallbacks),
+            qp_solved_fraction=n_ok / len(res.qp_status),
+        )
+    else:
+        row.update(qp_iterations_median=None, qp_iterations_max=None,
+                   qp_solve_time_median_us=None, qp_solve_time_p99_us=None, qp_fallbacks=None,
+                   qp_solved_fraction=None)
+    row["cpu_s"] = time.process_time() - c0
+    row["wall_s"] = time.perf_counter() - t0
+    row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    return row
