@@ -228,7 +228,10 @@ def test_small_sweep_on_local_cluster_then_rerun_computes_nothing(tmp_path, caps
     assert again["n_computed"] == 0 and again["n_stored_before"] == 4
     csv_rows = read_table(out / "table.csv")
     assert [r["key"] for r in csv_rows] == [r["key"] for r in rows]
-    assert [float(r["settle_1mm_ms"]) for r in csv_rows] == [r["settle_1mm_ms"] for r in rows]
+    for r, c in zip(rows, csv_rows, strict=True):
+        assert c["stable"] == str(r["stable"])
+        for k in ("settle_1mm_ms", "settle_0p02mm_ms", "overshoot_pct"):
+            assert (float(c[k]) if c[k] else None) == r[k], k  # never reached: empty cell
 
 
 # ------------------------------------------------------------------ a real cluster
