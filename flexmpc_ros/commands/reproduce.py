@@ -23,7 +23,8 @@ def add_arguments(p) -> None:
     p.add_argument("--quick", action="store_true",
                    help="shortened runs (1.5 s) for a smoke test; not comparable with the paper")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
-                   help="worker processes (default: the number of CPUs; 1: in this process)")
+                   help="worker processes of a Dask LocalCluster (default: the number of CPUs; "
+                        "1: in this process)")
     p.add_argument("--json", action="store_true",
                    help="print the report's JSON on stdout (human text goes to stderr)")
     p.set_defaults(_parser=p)
@@ -84,7 +85,9 @@ def run_jobs(jobs, executor=None, progress: ProgressBar | None = None) -> dict:
         return results
     from concurrent.futures import as_completed
 
-    futs = {executor.submit(fn, **kwargs): (key, label) for key, label, fn, kwargs in jobs}
+    # the keyword arguments travel as one dict: a Dask executor's submit() takes some keywords
+    # (key=, pure=, ...) for itself
+    futs = {executor.submit(_call, fn, kwargs): (key, label) for key, label, fn, kwargs in jobs}
     try:
         for f in as_completed(futs):
             key, label = futs[f]
@@ -99,6 +102,10 @@ def run_jobs(jobs, executor=None, progress: ProgressBar | None = None) -> dict:
             f.cancel()
         raise
     return results
+
+
+def _call(fn, kwargs: dict):
+    return fn(**kwargs)
 
 
 def _versions() -> dict:
@@ -168,9 +175,12 @@ def run(args) -> int:
         t_sim = time.perf_counter() - t0
         done = run_jobs(_section_jobs(R, results, out), None, bar)
     else:
-        from concurrent.futures import ProcessPoolExecutor
+        # the study engine's cluster (flexmpc_ros.studies.engine): a LocalCluster of `jobs`
+        # worker processes, used through its concurrent.futures interface
+        from flexmpc_ros.studies.engine import dask_client
 
-        with ProcessPoolExecutor(max_workers=jobs) as ex:
+        with dask_client(n_workers=jobs) as client:
+            ex = client.get_executor()
             results = run_jobs(sim_jobs, ex, bar)
             t_sim = time.perf_counter() - t0
             done = run_jobs(_section_jobs(R, results, out), ex, bar)
