@@ -365,3 +365,14 @@ def test_unreachable_scheduler_is_an_error(tmp_path, capsys, monkeypatch):
                f"tcp://127.0.0.1:{_free_port()}", "--no-progress"])
     assert rc == 1
     assert "--scheduler tcp://127.0.0.1:" in capsys.readouterr().err
+
+
+def test_studies_import_no_middleware_or_plotting():
+    code = ("import sys\n"
+            "import flexmpc_ros.studies.engine, flexmpc_ros.studies.table\n"
+            "import flexmpc_ros.studies.points, flexmpc_ros.studies.spec\n"
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('rclpy', 'matplotlib')]\n"
+            "assert not bad, bad\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
