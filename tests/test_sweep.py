@@ -201,9 +201,11 @@ def _assert_same_table(a: list[dict], b: list[dict]) -> None:
 def test_small_sweep_on_local_cluster_then_rerun_computes_nothing(tmp_path, capsys):
     path = _study(tmp_path, "small", SMALL)
     out = tmp_path / "out"
-    argv = ["sweep", str(path), "--out", str(out), "--workers", "2", "--no-progress", "--json"]
+    argv = ["sweep", str(path), "--out", str(out), "--workers", "2", "--json"]
     assert main(argv) == 0
-    doc = json.loads(capsys.readouterr().out)
+    cap = capsys.readouterr()
+    doc = json.loads(cap.out)
+    assert "4/4" in cap.err and "pt/s" in cap.err  # the progress bar: done, rate (time left)
     assert doc["n_computed"] == 4 and doc["n_workers"] == 2
     rows = read_table(out / "table.parquet")
     assert [r["point"] for r in rows] == [0, 1, 2, 3]
@@ -376,3 +378,12 @@ def test_studies_import_no_middleware_or_plotting():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stderr
+
+
+def test_true_plant_mesh_differs_from_the_model():
+    nominal = simulate(Scenario(duration_s=0.02))
+    fine = simulate(Scenario(duration_s=0.02, plant_mesh=(2, 2, 4)))
+    assert fine.x.shape[1] > nominal.x.shape[1]  # more elastic coordinates in the plant only
+    assert fine.x_hat.shape == nominal.x_hat.shape  # the observer keeps the model's
+    with pytest.raises(ValueError, match="n_el_follower must be even"):
+        Scenario(plant_mesh=(1, 1, 3))
