@@ -94,7 +94,7 @@ def heatmap_grid(rows: list[dict], x: str, y: str, value: str, at: dict | None =
 
 
 def _fmt(v) -> str:
-    return f"{v:g}" if isinstance(v, (int, float)) else str(v)
+    return f"{v:.3g}" if isinstance(v, (int, float)) else str(v)
 
 
 def plot_heatmap(grid: Grid, path, *, xlabel: str, ylabel: str, value_label: str,
@@ -107,7 +107,7 @@ def plot_heatmap(grid: Grid, path, *, xlabel: str, ylabel: str, value_label: str
     ny, nx = grid.value.shape
     if ny == 0 or nx == 0:
         raise ValueError(f"heatmap {title!r}: no points on the grid")
-    fig, axes = _figure(1, max(5.0, 0.55 * nx + 2.5), max(3.5, 0.45 * ny + 1.5))
+    fig, axes = _figure(1, min(9.0, max(5.0, 0.55 * nx + 2.5)), min(7.0, max(3.5, 0.45 * ny + 1.5)))
     ax = axes[0, 0]
     finite = grid.value[np.isfinite(grid.value)]
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
@@ -127,7 +127,7 @@ def plot_heatmap(grid: Grid, path, *, xlabel: str, ylabel: str, value_label: str
                     light = (v - vmin) / (vmax - vmin or 1.0) > 0.6
                     ax.text(i, j, f"{v:.0f}", ha="center", va="center", fontsize=7,
                             color="black" if light else "white")
-    step_x, step_y = max(1, nx // 12), max(1, ny // 12)
+    step_x, step_y = max(1, math.ceil(nx / 10)), max(1, math.ceil(ny / 10))  # <= 10 labels
     ax.set_xticks(range(0, nx, step_x), [_fmt(v) for v in grid.x[::step_x]])
     ax.set_yticks(range(0, ny, step_y), [_fmt(v) for v in grid.y[::step_y]])
     ax.set_xlabel(xlabel)
