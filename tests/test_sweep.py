@@ -33,8 +33,10 @@ BIN = Path(sys.executable).parent
 RUN_COLUMNS = ("cpu_s", "wall_s", "worker", "qp_solve_time_median_us", "qp_solve_time_p99_us")
 #: Relative agreement of a stable point's figures between two processes. OSQP chooses how
 #: often it adapts its step (rho) from the measured setup time (``adaptive_rho_interval`` 0,
-#: MpcConfig does not set it), so two runs of one point may differ in the last digits of the
-#: QP solutions; a stable loop keeps that difference small, a diverging one amplifies it.
+#: which MpcConfig does not set), so two runs of one point may differ in the last digits of
+#: the QP solutions; a stable loop keeps that difference small, a diverging one amplifies it
+#: (the overshoot of L1 x1.2, E x0.8 differed by 2e-7 relative between this process and a
+#: worker; by 3e-12 with the interval fixed at 25).
 REL_TOL = 1e-6
 TIMEOUT_S = {"cluster_up": 90.0, "sweep": 180.0, "first_result": 120.0}
 
@@ -266,7 +268,7 @@ def cluster(tmp_path):
     """`dask scheduler` and two `dask worker` processes (no nanny) on localhost ports."""
     port = _free_port()
     addr = f"tcp://127.0.0.1:{port}"
-    env = dict(os.environ, DASK_DISTRIBUTED__WORKER__DAEMON="False")
+    env = dict(os.environ)
     procs = {}
 
     def start(name, argv):
