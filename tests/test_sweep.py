@@ -36,7 +36,7 @@ RUN_COLUMNS = ("cpu_s", "wall_s", "worker", "qp_solve_time_median_us", "qp_solve
 #: which MpcConfig does not set), so two runs of one point may differ in the last digits of
 #: the QP solutions; a stable loop keeps that difference small, a diverging one amplifies it
 #: (the overshoot of L1 x1.2, E x0.8 differed by 2e-7 relative between this process and a
-#: worker; by 3e-12 with the interval fixed at 25).
+#: worker; by 2e-12 with the interval fixed at 25).
 REL_TOL = 1e-6
 TIMEOUT_S = {"cluster_up": 90.0, "sweep": 180.0, "first_result": 120.0}
 
