@@ -150,6 +150,7 @@ def _run(args, study, points) -> int:
         "n_points": len(points),
         "n_stored_before": len(points) - n_missing,
         "n_computed": stats.n_computed if stats else 0,
+        "warm_up_s": stats.warm_up_s if stats else 0.0,
         "compute_wall_s": stats.wall_s if stats else 0.0,
         "points_per_s": stats.rate_per_s if stats else None,
         "n_workers": stats.n_workers if stats else None,
@@ -167,8 +168,9 @@ def _run(args, study, points) -> int:
     else:
         rate = (f", {doc['points_per_s']:.2f} points/s on {doc['n_workers']} workers"
                 if stats else "")
+        warm = f" after {doc['warm_up_s']:.1f} s of worker warm-up" if stats else ""
         print(f"{study.name}: {len(rows)} points ({doc['n_computed']} computed in "
-              f"{doc['compute_wall_s']:.1f} s{rate}), {n_unstable} unstable; "
+              f"{doc['compute_wall_s']:.1f} s{rate}{warm}), {n_unstable} unstable; "
               f"mean CPU per point {doc['cpu_s_per_point_mean']:.3f} s")
         print(f"table: {table}")
         if plots:

@@ -19,7 +19,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-from flexmpc_ros.studies.evaluate import evaluate
+from flexmpc_ros.studies.evaluate import evaluate, warm_up
 from flexmpc_ros.studies.points import Point
 from flexmpc_ros.studies.store import ResultStore
 
@@ -43,6 +43,7 @@ class RunStats:
     wall_s: float
     n_workers: int
     scheduler: str
+    warm_up_s: float = 0.0
 
     @property
     def rate_per_s(self) -> float:
@@ -83,16 +84,23 @@ def run_points(points: list[Point], store: ResultStore, client, *, desc: str = "
                progress: bool = True, on_result=None) -> RunStats:
     """Compute the points of ``points`` missing from ``store`` on ``client``'s cluster.
 
-    Each result is added to ``store`` as its task finishes (then ``on_result(point, row)``
+    The workers present are warmed up first (:func:`~flexmpc_ros.studies.evaluate.warm_up`,
+    in parallel; ``RunStats.warm_up_s``, not part of ``wall_s``), so that the progress bar's
+    rate and time left are those of the points. Each result is added to ``store`` as its task
+    finishes (then ``on_result(point, row)``
     is called, if given). A point whose simulation raises stops the run with
     :class:`PointFailed` naming it, after the other tasks are cancelled; what completed stays
     stored.
     """
     from distributed import as_completed
 
-    t0 = time.perf_counter()
     missing = [p for p in points if p.key not in store]
     n_before = len(points) - len(missing)
+    t_warm = time.perf_counter()
+    if missing:
+        client.run(warm_up, on_error="ignore")  # a worker lost here is Dask's to replace
+    t_warm = time.perf_counter() - t_warm
+    t0 = time.perf_counter()
     info = client.scheduler_info()
     n_workers = len(info.get("workers", {}))
     bar = _progress(len(points), n_before, desc, progress)
@@ -117,4 +125,4 @@ def run_points(points: list[Point], store: ResultStore, client, *, desc: str = "
     finally:
         bar.close()
     return RunStats(len(points), n_before, len(missing), time.perf_counter() - t0, n_workers,
-                    info.get("address", ""))
+                    info.get("address", ""), t_warm)

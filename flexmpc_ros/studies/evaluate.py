@@ -67,3 +67,12 @@ def evaluate(scenario: Scenario) -> dict:
     row["wall_s"] = time.perf_counter() - t0
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     return row
+
+
+def warm_up() -> float:
+    """Load what a point needs (modules, the compiled plant's cached machine code, OSQP) with
+    a 2 ms closed loop; return the seconds it took. Run on every worker before the points, so
+    the first point of each worker costs what the others do."""
+    t0 = time.perf_counter()
+    simulate(Scenario(duration_s=2e-3))
+    return time.perf_counter() - t0
