@@ -76,11 +76,13 @@ def test_diagnostic_array_dependencies_sorted_and_each_once():
 
 
 def test_definitions_parse_with_mcap_ros2_and_type_hashes():
-    from mcap_ros2._dynamic import generate_dynamic
+    from mcap.records import Schema
 
     for ty in TYPES:
-        decoders = generate_dynamic(ty, message_definition(ty))
-        assert ty in decoders
+        schema = Schema(id=1, name=ty, encoding="ros2msg",
+                        data=message_definition(ty).encode())
+        assert DecoderFactory().decoder_for("cdr", schema) is not None
+    for ty in TYPES:
         h = type_hash(ty)
         assert h.startswith("RIHS01_") and len(h) == len("RIHS01_") + 64
     # the hash is the one rosidl wrote for the type itself (not a dependency's)
@@ -102,24 +104,45 @@ def test_bad_type_names_are_refused():
 # CDR bytes against rclpy
 # ---------------------------------------------------------------------------------------------
 def _padding_mask(ty: str, msg: dict, monkeypatch) -> np.ndarray:
-    """Positions of alignment padding, found with mcap_ros2's writer padding with 0xAA."""
-    from mcap_ros2 import _cdr
+    """Positions of alignment padding: the bytes that change when the encoder pads with 0xAA."""
+    zero = cdr.encode(ty, msg)
 
-    enc = cdr.dynamic_encoder(ty)
-    zero = enc(msg)
-    orig = _cdr.CdrWriter._align
-
-    def align_aa(self, size):
-        pad = (size - (self.offset - 4) % size) % size
+    def align_aa(self, n):
+        pad = (-(len(self.b) - 4)) % n
         if pad:
-            self.output.write(b"\xaa" * pad)
-            self.offset += pad
+            self.b += b"\xaa" * pad
 
-    monkeypatch.setattr(_cdr.CdrWriter, "_align", align_aa)
-    marked = enc(msg)
-    monkeypatch.setattr(_cdr.CdrWriter, "_align", orig)
+    cdr._string_seq_block.cache_clear()  # cached blocks hold their own padding
+    monkeypatch.setattr(cdr._Writer, "align", align_aa)
+    marked = cdr.encode(ty, msg)
+    monkeypatch.undo()
+    cdr._string_seq_block.cache_clear()
     assert len(zero) == len(marked)
     return np.frombuffer(zero, np.uint8) != np.frombuffer(marked, np.uint8)
+
+
+def _rosbags_typestore():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _rosbags_msg(ts, ty: str, d):
+    """A message dict as the ``rosbags`` message object of type ``ty`` (its field definitions)."""
+    from rosbags.interfaces import Nodetype
+
+    def value(node, spec, v):
+        if node == Nodetype.NAME:
+            return _rosbags_msg(ts, spec, v)
+        if node == Nodetype.BASE:
+            return v
+        (sub_node, sub_spec), _size = spec
+        if sub_node == Nodetype.BASE and sub_spec[0] not in ("string", "wstring"):
+            return np.asarray(v, dtype=sub_spec[0] if sub_spec[0] != "byte" else "uint8")
+        return [value(sub_node, sub_spec, x) for x in v]
+
+    _consts, fields = ts.fielddefs[ty]
+    return ts.types[ty](**{name: value(node, spec, d[name]) for name, (node, spec) in fields})
 
 
 def _listify(msg):
@@ -174,7 +197,7 @@ def _rclpy_clock(d: dict):
 
 CASES = [
     (T.JOINT_STATE, M.joint_state(0, ()), _rclpy_joint_state),
-    (T.JOINT_STATE, M.joint_state(1_234_567_891, T.MEASUREMENT_NAMES, [0.5, -1.25e-4]),
+    (T.JOINT_STATE, M.joint_state(1_234_567_891, T.MEASUREMENT_NAMES, [0.5, -1.25e-4, -2.5e-5]),
      _rclpy_joint_state),
     (T.JOINT_STATE,
      M.joint_state(3_000_000_001, T.PLANT_STATE_NAMES, np.linspace(-1, 1, len(T.PLANT_STATE_NAMES)),
@@ -200,8 +223,9 @@ def test_cdr_equals_rclpy_serialize_message(ty, msg, to_rclpy, monkeypatch):
     from rclpy.serialization import deserialize_message, serialize_message
 
     ours = cdr.encode(ty, msg)
-    # bit-identical to mcap_ros2's generic serializer (which zeroes its padding too)
-    assert ours == cdr.dynamic_encoder(ty)(_listify(msg))
+    # bit-identical to rosbags' serializer (which zeroes its padding too)
+    ts = _rosbags_typestore()
+    assert ours == bytes(ts.serialize_cdr(_rosbags_msg(ts, ty, msg), ty))
     ref_msg = to_rclpy(msg)
     theirs = serialize_message(ref_msg)
     # Fast CDR may end its buffer with spare bytes and leaves padding uninitialized: compare
@@ -224,13 +248,9 @@ def test_cdr_equals_rclpy_serialize_message(ty, msg, to_rclpy, monkeypatch):
         assert back == ref_msg
 
 
-def test_dynamic_fallback_for_other_types():
-    from geometry_msgs.msg import Vector3
-    from rclpy.serialization import deserialize_message, serialize_message
-
-    ours = cdr.encode("geometry_msgs/msg/Vector3", {"x": 1.0, "y": -2.0, "z": 3.5})
-    assert ours[: len(ours)] == serialize_message(Vector3(x=1.0, y=-2.0, z=3.5))[: len(ours)]
-    assert deserialize_message(ours, Vector3) == Vector3(x=1.0, y=-2.0, z=3.5)
+def test_encode_refuses_types_it_has_no_encoder_for():
+    with pytest.raises(ValueError, match="no CDR encoder for geometry_msgs/msg/Vector3"):
+        cdr.encode("geometry_msgs/msg/Vector3", {"x": 1.0, "y": -2.0, "z": 3.5})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -322,7 +342,7 @@ def test_qos_presets_follow_design_table():
 # ---------------------------------------------------------------------------------------------
 def _write_small(path: Path, n: int = 50) -> list[dict]:
     sent = []
-    with BagWriter(path, chunk_size=4096) as bag:
+    with BagWriter(path, chunk_size=4096, time_base="simulated") as bag:
         bag.add_run_metadata({"controller": "mpc", "fc_hz": 1000.0, "perturb": {"L1": 0.8},
                               "seed": np.int64(3)})
         for topic, ty in T.TOPIC_TYPES.items():
@@ -330,7 +350,7 @@ def _write_small(path: Path, n: int = 50) -> list[dict]:
         for k in range(n):
             ns = 1_000_000 * k
             m = M.joint_state(ns, T.MEASUREMENT_NAMES, [0.01 * k, 1e-5 * k])
-            bag.write(T.MEASUREMENT, m, log_time_ns=ns + 250_000)
+            bag.write(T.MEASUREMENT, m, log_time_ns=ns + 250_000, publish_time_ns=ns + 100_000)
             sent.append(m)
         bag.write(T.DIAGNOSTICS, M.diagnostic_array(5, [{"name": "plant", "values": {"a": 1}}]),
                   log_time_ns=6)
@@ -353,12 +373,16 @@ def test_file_layout_as_rosbag2_writes_it(tmp_path):
         assert s.encoding == "ros2msg"
         assert s.data.decode() == message_definition(name)
     chans = {c.topic: c for c in summary.channels.values()}
-    assert set(chans) == set(T.TOPIC_TYPES)
+    # a channel per topic with messages: the registered topics that stayed silent have none
+    assert set(chans) == {T.MEASUREMENT, T.DIAGNOSTICS, T.CLOCK}
     for topic, c in chans.items():
         assert c.message_encoding == "cdr"
         assert c.metadata["offered_qos_profiles"] == qos_to_yaml(T.default_qos(topic))
         assert c.metadata["topic_type_hash"] == type_hash(T.TOPIC_TYPES[topic])
     assert summary.statistics.message_count == 52
+    assert all(c > 0 for c in summary.statistics.channel_message_counts.values())
+    assert not summary.attachment_indexes
+    assert metadata["flexmpc_time"]["time_base"] == "simulated"
     assert summary.chunk_indexes and all(ci.compression == "zstd" for ci in summary.chunk_indexes)
     run_md = metadata[RUN_METADATA_NAME]
     assert {k: json.loads(v) for k, v in run_md.items()} == {
@@ -378,7 +402,7 @@ def test_round_trip_with_official_reader(tmp_path):
     for (topic, log_t, pub_t, _seq, dec), m in zip(got, sent, strict=True):
         assert topic == T.MEASUREMENT
         stamp = M.time_to_ns(m["header"]["stamp"])
-        assert (log_t, pub_t) == (stamp + 250_000, stamp)  # publish_time = header stamp
+        assert (log_t, pub_t) == (stamp + 250_000, stamp + 100_000)
         assert M.time_to_ns(dec.header.stamp) == stamp
         assert list(dec.name) == m["name"]
         np.testing.assert_array_equal(np.asarray(dec.position), m["position"])
@@ -393,7 +417,13 @@ def test_round_trip_with_official_reader(tmp_path):
     assert run.diagnostics[0].statuses[0]["values"] == {"a": "1"}
     assert run.clock_ns.tolist() == [9]
     assert len(run.joint(T.PLANT_STATE)) == 0  # registered, no messages: empty series
-    assert run.topics[T.PLANT_STATE].count == 0
+    assert T.PLANT_STATE not in run.topics
+    assert run.time_base == "simulated"
+    with BagWriter(tmp_path / "c.mcap") as bag:  # publish_time defaults to log_time
+        bag.write(T.MEASUREMENT, sent[3], log_time_ns=7)
+    (m,) = iter_raw_messages(tmp_path / "c.mcap")
+    assert (m.log_time_ns, m.publish_time_ns) == (7, 7)
+    assert read_run(tmp_path / "c.mcap").time_base is None
 
 
 def test_raw_cdr_from_rclpy_round_trip(tmp_path):
@@ -461,6 +491,10 @@ def test_writer_refuses_bad_calls(tmp_path):
         bag.write(T.CLOCK, M.clock(0), log_time_ns=1.5)
     with pytest.raises(ValueError, match="encapsulation"):
         bag.write_raw("/x", b"\x01", 0)
+    with pytest.raises(ValueError, match="publish_time_ns .* is after log_time_ns"):
+        bag.write_raw("/x", b"\x00\x01\x00\x00", 5, 6)
+    with pytest.raises(FileNotFoundError):
+        bag.add_topic("/y", "sensor_msgs/msg/NoSuchType")
     with pytest.raises(ValueError, match="starting with '/'"):
         bag.add_topic("x", T.CLOCK_TYPE)
     with pytest.raises(TypeError, match="str to str"):
@@ -473,6 +507,8 @@ def test_writer_refuses_bad_calls(tmp_path):
         BagWriter(tmp_path / "d.mcap", compression="gzip")
     with pytest.raises(ValueError, match="chunk_size"):
         BagWriter(tmp_path / "d.mcap", chunk_size=0)
+    with pytest.raises(ValueError, match="time_base"):
+        BagWriter(tmp_path / "d.mcap", time_base="sim")
 
 
 def test_reader_errors(tmp_path):
@@ -577,3 +613,94 @@ def test_sigkill_after_flush_keeps_flushed_messages(tmp_path):
     assert q.size >= 2000
     np.testing.assert_array_equal(q, np.arange(q.size))  # a gap-free prefix
     assert run.metadata == {"controller": "mpc"}
+
+
+# ---------------------------------------------------------------------------------------------
+# other tools on our files: pymcap-cli doctor, rosbags
+# ---------------------------------------------------------------------------------------------
+ROOT = Path(__file__).resolve().parents[1]
+COMMITTED_BAGS = sorted((ROOT / "bags").glob("*.mcap"))
+#: doctor's advisory notes (severity info) that describe a choice, not a fault: the files have
+#: no attachments; and the recorder node ends its chunk every flush_period_s (0.1 s: what a
+#: SIGKILL can lose), which at the graph's message rates is below doctor's 64 kB median
+DOCTOR_NOTES = {"NO_ATTACHMENTS": "any", "SMALL_CHUNKS": "recorder"}
+
+
+def _simulated_recording(path: Path, controller: str = "pid") -> Path:
+    from flexmpc_ros.recording.simrec import SimRecorder
+    from flexmpc_ros.sim.closedloop import Scenario, simulate
+
+    simulate(Scenario(controller=controller, duration_s=0.25), SimRecorder(path))
+    return path
+
+
+def doctor_findings(paths) -> dict[str, list[dict]]:
+    """``pymcap-cli doctor`` of each file (run side by side): its findings as JSON objects."""
+    exe = Path(sys.executable).with_name("pymcap-cli")
+    procs = {str(p): subprocess.Popen([str(exe), "doctor", str(p), "--format", "jsonl"],
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for p in paths}
+    out = {}
+    for p, proc in procs.items():
+        stdout, stderr = proc.communicate(timeout=300)
+        lines = [json.loads(ln) for ln in stdout.splitlines() if ln.startswith("{")]
+        summary = [ln for ln in lines if ln["type"] == "summary"]
+        assert summary and summary[0]["complete"], f"doctor did not finish {p}: {stderr}"
+        out[p] = [ln for ln in lines if ln["type"] == "finding"]
+    return out
+
+
+def test_doctor_finds_nothing_on_a_committed_bag_and_an_inprocess_recording(tmp_path):
+    """A recording of the recorder node over ROS 2 (lockstep, the smallest of bags/; the three
+    are made alike) and one of an in-process simulation."""
+    bag = ROOT / "bags" / "s0_mpc_100hz.mcap"
+    sim = _simulated_recording(tmp_path / "sim.mcap")
+    found = doctor_findings([bag, sim])
+    for path, maker in ((bag, "recorder"), (sim, "inprocess")):
+        ours = [f for f in found[str(path)]
+                if not (f["severity"] == "info" and DOCTOR_NOTES.get(f["code"]) in ("any", maker))]
+        assert not ours, f"{path}: {ours[:5]}"
+
+
+def test_committed_bags_follow_the_time_conventions():
+    for path in COMMITTED_BAGS:
+        run = read_run(path)
+        assert run.time_base == "simulated", path
+        assert all(info.count > 0 for info in run.topics.values()), path
+        for series in run.joints.values():
+            assert np.all(series.publish_time_ns <= series.log_time_ns), (path, series.topic)
+        # every stamp is simulated time: within the run, not the wall clock's year
+        end = run.end_time_ns
+        for series in run.joints.values():
+            assert np.all(series.stamp_ns <= end + 10**9), (path, series.topic)
+        assert all(0 <= d.stamp_ns <= end + 10**9 for d in run.diagnostics), path
+
+
+def test_rosbags_reads_what_mcap_reads(tmp_path):
+    """rosbags (its own MCAP reader and CDR deserializer) against mcap + mcap_ros2."""
+    from rosbags.rosbag2 import Reader
+
+    ts = _rosbags_typestore()
+    for path in (_simulated_recording(tmp_path / "mpc.mcap", "mpc"), COMMITTED_BAGS[0]):
+        with open(path, "rb") as f:
+            theirs = [(ch.topic, m.log_time, dec) for _s, ch, m, dec in
+                      make_reader(f, decoder_factories=[DecoderFactory()])
+                      .iter_decoded_messages(log_time_order=False)]
+        with Reader(path) as reader:
+            assert {c.topic: c.msgtype for c in reader.connections} == {
+                t: info.type_name for t, info in read_run(path).topics.items()}
+            ours = [(c.topic, t, ts.deserialize_cdr(raw, c.msgtype))
+                    for c, t, raw in reader.messages()]
+        assert len(ours) == len(theirs) > 0
+        assert sorted((t, lt) for t, lt, _ in ours) == sorted((t, lt) for t, lt, _ in theirs)
+        by_key = {(t, lt, M.time_to_ns(d.header.stamp)): d for t, lt, d in theirs
+                  if t == T.MEASUREMENT}
+        checked = 0
+        for topic, lt, msg in ours:
+            if topic != T.MEASUREMENT:
+                continue
+            ref = by_key[(topic, lt, M.time_to_ns(msg.header.stamp))]
+            assert list(msg.name) == list(ref.name)
+            np.testing.assert_array_equal(msg.position, np.asarray(ref.position))
+            checked += 1
+        assert checked > 0

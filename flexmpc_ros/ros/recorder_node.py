@@ -3,10 +3,13 @@
 Subscribes to every topic raw (CDR bytes, no deserialization) and writes them with
 :class:`flexmpc_ros.recording.bag.BagWriter`:
 
-- ``log_time`` = receive time on the node's clock (system time; simulated time under
-  ``use_sim_time``, as rosbag2 does), ``publish_time`` = the message's header stamp, read from the
-  CDR bytes (``int32 sec``, ``uint32 nanosec`` at bytes 4..12; every recorded type starts with a
-  Header or a Time);
+- rosbag2's times: ``log_time`` = when the recorder took the message, on the node's clock
+  (system time; simulated time under ``use_sim_time``, as rosbag2 does), ``publish_time`` = when
+  it was sent: the DDS source timestamp of the sample (message info). That timestamp is wall
+  time; under ``use_sim_time`` the recording's times are all simulated, so the publish time is
+  the simulated receive time less the transport delay measured on the wall clock (receipt minus
+  source timestamp). Either way ``publish_time <= log_time``, and the file's metadata
+  ``flexmpc_time`` names its time base (``simulated`` or ``wall``);
 - subscriptions with the topic's QoS (reliable where the publishers are reliable, transient
   local for ``/flexmpc/reference`` so the latched reference is recorded) and a deep queue
   (``depth``, default 10000 messages, 10 s of a 1 kHz topic) so that a stall of the recorder
@@ -21,6 +24,15 @@ Subscribes to every topic raw (CDR bytes, no deserialization) and writes them wi
 Lost messages are counted from the middleware's ``message_lost`` events and reported as
 ``messages_lost`` in the recorder's diagnostics (which :func:`flexmpc_ros.analysis.runs.
 realtime_metrics` reads).
+
+Topic names: the recorder subscribes by the nodes' names (:func:`~flexmpc_ros.recording.
+topics.node_topic`), which resolve in its namespace and through its remaps, and records each
+topic under that resolved name, as rosbag2 does (``/rig2/flexmpc/plant_state``). The metadata
+record ``flexmpc_topics`` maps each project topic to its name in the file, so that the reader
+gives the analysis the project's names whatever the namespace.
+
+Live view: with ``foxglove_port`` set, the recorder also serves every topic it takes over the
+Foxglove WebSocket protocol (:mod:`flexmpc_ros.ros.liveview`).
 """
 from __future__ import annotations
 
@@ -35,11 +47,10 @@ from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 
 from ..recording import topics as T
-from ..recording.bag import BagWriter
+from ..recording.bag import TOPIC_NAMES_METADATA_NAME, BagWriter
 from ..recording.topics import TOPIC_TYPES, default_qos
 from . import common
-from .codec import header_stamp_ns
-from .common import ERROR, OK, WARN, Diagnostics, FlexNode, qos, run_node
+from .common import ERROR, OK, WARN, Diagnostics, FlexNode, qos, run_node, with_message_info
 from .params import ConfigParameters
 
 
@@ -59,7 +70,8 @@ class RecorderConfig:
     path: str = field(default="", metadata={"doc": "output MCAP file (required)", "unit": ""})
     topics: str = field(
         default="",
-        metadata={"doc": "comma-separated topics to record (empty: all flexmpc topics)",
+        metadata={"doc": "comma-separated project topics to record, e.g. /flexmpc/measurement "
+                  "(recorded under the node's namespace and remaps; empty: all flexmpc topics)",
                   "unit": ""},
     )
     flush_period_s: float = field(
@@ -95,6 +107,16 @@ class RecorderConfig:
         metadata={"doc": "period of the /diagnostics status", "unit": "s", "min": 0.01,
                   "max": 60.0},
     )
+    foxglove_port: int = field(
+        default=0,
+        metadata={"doc": "serve the recorded topics live over the Foxglove WebSocket protocol "
+                  "on this TCP port (0: no live view)", "unit": "", "min": 0, "max": 65535},
+    )
+    foxglove_host: str = field(
+        default="127.0.0.1",
+        metadata={"doc": "address the live view listens on (0.0.0.0: every interface)",
+                  "unit": ""},
+    )
 
     def __post_init__(self):
         if not isinstance(self.path, str) or not self.path:
@@ -107,6 +129,14 @@ class RecorderConfig:
                     f"RecorderConfig.topics: unknown topic {t!r}; expected some of "
                     f"{sorted(TOPIC_TYPES)}"
                 )
+        if (not isinstance(self.foxglove_port, int) or isinstance(self.foxglove_port, bool)
+                or not 0 <= self.foxglove_port <= 65535):
+            raise ValueError(
+                f"RecorderConfig.foxglove_port must be a TCP port 1..65535 or 0 (no live view), "
+                f"got {self.foxglove_port!r}")
+        if not isinstance(self.foxglove_host, str) or not self.foxglove_host.strip():
+            raise ValueError(
+                f"RecorderConfig.foxglove_host must be an address, got {self.foxglove_host!r}")
         if self.compression not in ("zstd", "lz4", "none"):
             raise ValueError(
                 f"RecorderConfig.compression must be zstd, lz4 or none, got {self.compression!r}"
@@ -141,19 +171,33 @@ class RecorderNode(FlexNode):
                 "flush_period_s", "drain_s", "max_drain_s"},
         )
         cfg = self.params.config
-        self.bag = BagWriter(cfg.path, compression=cfg.compression)
+        self.sim_time = bool(self.get_parameter("use_sim_time").value)
+        self.bag = BagWriter(cfg.path, compression=cfg.compression,
+                             time_base="simulated" if self.sim_time else "wall")
         self.counts: dict[str, int] = {}
         self.lost = 0
         self.bad_stamps = 0
+        self.no_source_time = 0
         self.write_error: str | None = None
         self._rate_mark = (time.monotonic(), 0)     # (time, messages) at the last status
         self._last_msg = time.monotonic()
         self._stop_at: float | None = None
+        #: the name of each topic on the graph (namespace and remaps applied)
+        self.recorded_as = {t: self.resolve_topic_name(T.node_topic(t)) for t in cfg.topic_list}
+        self.live = None
         try:
             if cfg.run_metadata:
                 self.bag.add_run_metadata(json.loads(cfg.run_metadata))
-            for topic in cfg.topic_list:
-                self.bag.add_topic(topic, TOPIC_TYPES[topic], default_qos(topic))
+            self.bag.add_metadata(TOPIC_NAMES_METADATA_NAME, self.recorded_as)
+            for topic, name in self.recorded_as.items():
+                self.bag.add_topic(name, TOPIC_TYPES[topic], default_qos(topic))
+            if cfg.foxglove_port:
+                from .liveview import LiveView
+
+                self.live = LiveView(
+                    {name: TOPIC_TYPES[t] for t, name in self.recorded_as.items()},
+                    cfg.foxglove_host, cfg.foxglove_port,
+                    name=f"flexmpc_ros {self.get_namespace()}")
         except Exception:
             self.bag.close()
             raise
@@ -162,7 +206,8 @@ class RecorderNode(FlexNode):
             self.counts[topic] = 0
             events = SubscriptionEventCallbacks(message_lost=self._on_lost)
             self._subs[topic] = self.create_subscription(
-                _msg_class(TOPIC_TYPES[topic]), topic, self._callback(topic),
+                _msg_class(TOPIC_TYPES[topic]), T.node_topic(topic),
+                with_message_info(self._callback(topic)),
                 qos(topic, depth=cfg.depth), raw=True, event_callbacks=events,
             )
         self._flush_timer = self.create_timer(
@@ -175,31 +220,40 @@ class RecorderNode(FlexNode):
             common.endpoint_counts({}, self._subs),
         )
         self.get_logger().info(f"recording {len(self._subs)} topics to {cfg.path}")
+        if self.live is not None:
+            self.get_logger().info(f"live view (Foxglove WebSocket) at {self.live.url}")
 
     # ------------------------------------------------------------------ messages
     def _callback(self, topic: str):
         clock = self.get_clock()
         # receive time on the node's clock: simulated under use_sim_time, else the system
         # clock, which time.time_ns reads without building rclpy Time objects
-        if self.get_parameter("use_sim_time").value:
-            def now_ns() -> int:
-                return clock.now().nanoseconds
-        else:
-            now_ns = time.time_ns
+        sim_time = self.sim_time
+        wall_ns = time.time_ns
         bag = self.bag
         counts = self.counts
         data_topic = topic != T.DIAGNOSTICS  # the quiet check after a stop ignores statuses
+        name = self.recorded_as[topic]
+        live = self.live.sender(name) if self.live is not None else None
 
-        def on_message(data: bytes) -> None:
+        def on_message(data: bytes, info: dict) -> None:
             if self.write_error is not None:
                 return
-            log_ns = now_ns()
-            pub_ns = header_stamp_ns(data)
-            if pub_ns is None or pub_ns < 0:
-                self.bad_stamps += 1
+            wall = wall_ns()
+            log_ns = clock.now().nanoseconds if sim_time else wall
+            sent = info.get("source_timestamp") or 0
+            if sent <= 0:  # an rmw without source timestamps: sent when received
+                self.no_source_time += 1
                 pub_ns = log_ns
+            elif sim_time:
+                pub_ns = log_ns - max(0, wall - sent)
+            else:
+                pub_ns = sent
+            pub_ns = min(max(pub_ns, 0), log_ns)
+            if live is not None:
+                live(data, log_ns)
             try:
-                bag.write_raw(topic, data, log_ns, pub_ns)
+                bag.write_raw(name, data, log_ns, pub_ns)
             except OSError as exc:
                 self._fail(f"cannot write {bag.path}: {exc}")
                 return
@@ -264,6 +318,9 @@ class RecorderNode(FlexNode):
             self.finished = True
 
     def close(self) -> None:
+        if self.live is not None:
+            self.live.close()
+            self.live = None
         if not self.bag.closed:
             try:
                 self.bag.close()
@@ -288,8 +345,11 @@ class RecorderNode(FlexNode):
             "messages_lost": self.lost,
             "rate_hz": (total - n0) / (now - t0) if now > t0 else 0.0,
             "bad_stamps": self.bad_stamps,
+            "no_source_time": self.no_source_time,
             "path": str(self.bag.path),
         }
+        if self.live is not None:
+            values["live_view"] = self.live.url
         values.update({f"count {t}": n for t, n in self.counts.items()})
         if self.write_error is not None:
             return ERROR, self.write_error, values

@@ -22,7 +22,7 @@ METRIC_KEYS = (
     "stable",
 )
 
-#: Settling thresholds on |u10_local| [m], one per ``settle_*`` key.
+#: Settling thresholds on |u10| [m], one per ``settle_*`` key.
 SETTLE_THRESHOLDS_M = {
     "settle_1mm_ms": 1e-3,
     "settle_0p1mm_ms": 1e-4,
@@ -33,7 +33,7 @@ SETTLE_THRESHOLDS_M = {
 STABLE_WINDOW_FRACTION = 0.10  # last 10 % of the run
 STABLE_Q_BAND_FRACTION = 0.02  # |q - q_ref| within 2 % of the step
 STABLE_Q_BAND_ZERO_STEP_RAD = 1e-3  # band used when the step is zero
-STABLE_U10_MAX_M = 1e-3  # |u10_local| below 1 mm
+STABLE_U10_MAX_M = 1e-3  # |u10| below 1 mm
 STABLE_GROWTH_FACTOR = 1.10  # second half may exceed the first half's peak by 10 % ...
 STABLE_GROWTH_FLOOR_M = 1e-6  # ... plus 1 um (noise floor)
 
@@ -89,7 +89,7 @@ def _first_crossing_s(t: np.ndarray, p: np.ndarray, level: float) -> float | Non
 def compute_metrics(
     t_s,
     q_rad,
-    u10_local_m,
+    u10_m,
     tau_nm,
     q_ref_rad: float,
     t_step_s: float = 0.0,
@@ -104,8 +104,9 @@ def compute_metrics(
         Sample times [s], finite and strictly increasing, ``n >= 2``.
     q_rad : array, shape ``(n,)``
         Crank angle [rad].
-    u10_local_m : array, shape ``(n,)``
-        Transverse deflection of the follower mid-span in the follower's frame [m].
+    u10_m : array, shape ``(n,)``
+        Vibration output of the follower mid-span [m]: ``u10_erls`` for the paper's Table 2,
+        ``u10_chord`` for the second block (:func:`chord_metrics`).
     tau_nm : array, shape ``(n,)``
         Crank torque (applied or commanded) [N m].
     q_ref_rad : float
@@ -139,7 +140,7 @@ def compute_metrics(
         ``stable``
             True when all of the following hold:
 
-            1. every sample of ``q_rad``, ``u10_local_m`` and ``tau_nm`` is finite (the whole
+            1. every sample of ``q_rad``, ``u10_m`` and ``tau_nm`` is finite (the whole
                run, before the step too);
             2. in the window :math:`W`, the last 10 % of the run after the step,
                :math:`t \ge t_{end} - 0.1\,(t_{end} - t_{step})` (at least the last two
@@ -162,7 +163,7 @@ def compute_metrics(
     if n < 2:
         raise ValueError(f"t_s must have at least 2 samples, got {n}")
     q = _series("q_rad", q_rad, n)
-    u10 = _series("u10_local_m", u10_local_m, n)
+    u10 = _series("u10_m", u10_m, n)
     tau = _series("tau_nm", tau_nm, n)
     if not np.all(np.isfinite(t)):
         raise ValueError("t_s must be finite")
@@ -225,6 +226,25 @@ def compute_metrics(
     return {k: out[k] for k in METRIC_KEYS}
 
 
+#: The metrics that depend on the vibration output, reported a second time on ``u10_chord``
+#: under the keys ``chord_<key>`` (:func:`chord_metrics`).
+CHORD_KEYS = ("settle_1mm_ms", "settle_0p1mm_ms", "settle_0p02mm_ms", "peak_u10_mm")
+CHORD_PREFIX = "chord_"
+
+
+def chord_metrics(t_s, q_rad, u10_chord_m, tau_nm, q_ref_rad: float,
+                  t_step_s: float = 0.0) -> dict:
+    """The :data:`CHORD_KEYS` metrics of the chord deflection, keyed ``chord_<key>``."""
+    m = compute_metrics(t_s, q_rad, u10_chord_m, tau_nm, q_ref_rad, t_step_s)
+    return {CHORD_PREFIX + k: m[k] for k in CHORD_KEYS}
+
+
+def chord_view(metrics: dict) -> dict:
+    """``metrics`` with its ``chord_<key>`` figures under the plain keys (for a table of the
+    chord block); keys without a chord figure are left out."""
+    return {k: metrics[CHORD_PREFIX + k] for k in CHORD_KEYS if CHORD_PREFIX + k in metrics}
+
+
 def _stable(t, q, u10, tau, q_ref, step, t_step) -> bool:
     if not (np.all(np.isfinite(q)) and np.all(np.isfinite(u10)) and np.all(np.isfinite(tau))):
         return False
@@ -273,7 +293,8 @@ def _escape(label: str) -> str:
     return str(label).replace("|", "\\|")
 
 
-def format_table(rows: list[tuple[str, dict]], paper: dict | None = None) -> str:
+def format_table(rows: list[tuple[str, dict]], paper: dict | None = None,
+                 block: str = "erls") -> str:
     """Markdown table of several runs in the layout of the paper's Table 2.
 
     Parameters
@@ -286,24 +307,46 @@ def format_table(rows: list[tuple[str, dict]], paper: dict | None = None) -> str
         whose label is a key of ``paper`` is followed by a row ``"<label> (paper)"`` with those
         figures; figures the paper does not give print ``-``.
 
+    block : {"erls", "chord"}
+        ``"erls"``: the metrics as they are (on u10_erls, the paper's quantity); ``"chord"``:
+        the :data:`CHORD_KEYS` columns from the ``chord_*`` figures, without the paper's rows.
+
     Returns
     -------
     str
         The table, one line per row, ending with a newline. ``None`` settling times print as
         ``not settled``, other ``None`` figures as ``n/a``.
     """
-    header = ["controller"] + [title for _, title, _ in TABLE_COLUMNS]
+    if block not in ("erls", "chord"):
+        raise ValueError(f"block must be 'erls' or 'chord', got {block!r}")
+    columns = TABLE_COLUMNS if block == "erls" else tuple(
+        c for c in TABLE_COLUMNS if c[0] in CHORD_KEYS)
+    header = ["controller"] + [title for _, title, _ in columns]
     lines = [
         "| " + " | ".join(header) + " |",
-        "|" + "|".join(["---"] + ["---:"] * len(TABLE_COLUMNS)) + "|",
+        "|" + "|".join(["---"] + ["---:"] * len(columns)) + "|",
     ]
+    if block == "chord":
+        paper = None
     for label, metrics in rows:
         if not isinstance(metrics, dict):
             raise ValueError(f"metrics of row {label!r} must be a dict, got {type(metrics)}")
+        if block == "chord":
+            metrics = chord_view(metrics)
         entries = [(str(label), metrics)]
         if paper is not None and label in paper:
             entries.append((f"{label} (paper)", paper[label]))
         for name, m in entries:
-            cells = [_escape(name)] + [_cell(m, key, fmt) for key, _, fmt in TABLE_COLUMNS]
+            cells = [_escape(name)] + [_cell(m, key, fmt) for key, _, fmt in columns]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def format_tables(rows: list[tuple[str, dict]], paper: dict | None = None) -> str:
+    """Table 2 on ``u10_erls`` (with the paper's rows), then, if any row has them, the chord
+    block on ``u10_chord``; each under a one-line heading."""
+    out = "On u10_erls (the paper's quantity):\n\n" + format_table(rows, paper)
+    if any(chord_view(m) for _, m in rows if isinstance(m, dict)):
+        out += "\nOn u10_chord (deflection from the follower's chord):\n\n" + format_table(
+            rows, block="chord")
+    return out
