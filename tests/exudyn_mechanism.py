@@ -58,8 +58,8 @@ class ExudynMechanism:
     rho_inf: float = 0.9             # its spectral radius at infinite frequency
     #: Newton's relative tolerance; Exudyn's default 1e-8 is below what these stiff beams
     #: (EA / element length ~ 1e8 N/m) resolve in double precision: Newton stalls near 1.5e-8
-    #: and the solver keeps halving its step. 1e-6 changes the outputs by less than 1e-4 of
-    #: their size (docs/exudyn_check.md)
+    #: and the solver keeps halving its step (a 1 s run takes minutes). Against 1e-8, 1e-6
+    #: changes q by 0.08 % of its travel and the u10_chord RMS by 0.03 % (docs/exudyn_check.md)
     newton_rtol: float = 1e-6
     verbose: int = 0                 # Exudyn's verboseMode, and its statistics if > 0
 

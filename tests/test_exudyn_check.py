@@ -22,14 +22,14 @@ import exudyn_mechanism
 import numpy as np
 import pytest
 
-from flexmpc_ros.model.kinematics import link_angles
 from flexmpc_ros.model.plant import PlantEmulator
 from flexmpc_ros.params import ActuatorSensorConfig, PlantParams
 
 DT_S = 1e-3
 TOL = {
-    # spec (issue 11, item 4). Measured, 5 N m / 3 ms pulse, 1 s: q 0.53 % of the travel,
-    # correlation 0.9998, RMS +0.34 % (ours 4/4/8 against Exudyn ANCF 8/8/16)
+    # spec (issue 11, item 4). Measured, ours 4/4/8 against Exudyn's 4/4/8: 5 N m / 3 ms
+    # pulse, 1 s: q 0.53 % of the travel, correlation 0.99989, RMS +0.35 %; large move to
+    # 120 deg, 0.8 s: q 0.15 %, correlation 0.9961, RMS +2.7 % (docs/exudyn_check.md)
     "q_pct_travel": 1.0,
     "corr_min": 0.99,
     "rms_rel": 0.03,
@@ -47,25 +47,16 @@ def ours(mesh: tuple[int, int, int], torque: np.ndarray, t_end_s: float):
     n_steps = int(round(t_end_s / DT_S))
     q = np.empty(n_steps + 1)
     chord = np.empty(n_steps + 1)
-    q[0], chord[0] = plant.model.hub_angle(plant.x), u10_chord(plant.model, plant.x)
+    q[0], chord[0] = sample(plant)
     for k in range(n_steps):
         plant.step(float(torque[k]) if k < len(torque) else 0.0, DT_S)
-        q[k + 1], chord[k + 1] = plant.model.hub_angle(plant.x), u10_chord(plant.model, plant.x)
+        q[k + 1], chord[k + 1] = sample(plant)
     return q, chord
 
 
-def u10_chord(model, x: np.ndarray) -> float:
-    """Signed distance of the follower's mid-span M from the line D -> C (positive to its
-    left) [m], from our state: each node's position is its ERLS position plus its elastic
-    translation (the ERLS of the integrated coordinate ``q = x[-1]``)."""
-    p = model.params
-    _, _, u, q = model.split(x)
-    th3 = link_angles(q, p.L1, p.L2, p.L3, p.L4).th[2]
-    e = np.array([math.cos(th3), math.sin(th3)])
-    ix = model.mesh.index
-    dc = p.L3 * e + np.array([u[ix["u5"]], u[ix["u6"]]])        # C - D
-    dm = 0.5 * p.L3 * e + np.array([u[ix["u9"]], u[ix["u10"]]])  # M - D
-    return float((dc[0] * dm[1] - dc[1] * dm[0]) / math.hypot(dc[0], dc[1]))
+def sample(plant: PlantEmulator) -> tuple[float, float]:
+    """The encoder angle and ``u10_chord`` of the plant's true state now."""
+    return plant.model.hub_angle(plant.x), plant.model.vibration_outputs(plant.x)[1]
 
 
 def deviation(q, chord, ref_q, ref_chord) -> dict[str, float]:
@@ -120,14 +111,37 @@ def test_pulse_response_of_the_papers_mesh_is_reported(pulse_runs, record_proper
     assert all(math.isfinite(v) for v in dev.values())
 
 
+@pytest.fixture(scope="module")
+def large_move_run():
+    return exudyn_mechanism.simulate(exudyn_mechanism.ExudynMechanism(), LARGE_MOVE, 0.8)
+
+
+def test_large_move_agrees_with_exudyn(large_move_run, record_property):
+    exu = large_move_run
+    # the move reaches about 120 deg and stays inside the crank's travel (163 deg)
+    assert math.radians(110) < np.max(exu.q) < math.radians(160)
+    assert np.min(exu.q) > -math.radians(1)
+    check("large_move", (4, 4, 8), LARGE_MOVE, exu, record_property, assert_it=True)
+
+
+def test_large_move_of_the_papers_mesh_is_reported(large_move_run, record_property):
+    dev = check("large_move", (1, 1, 2), LARGE_MOVE, large_move_run, record_property,
+                assert_it=False)
+    assert all(math.isfinite(v) for v in dev.values())
+
+
 def test_the_check_tells_a_stiffer_mechanism_apart(pulse_runs):
-    """The same comparison fails for a plant 5 % stiffer (modes 2.5 % higher): the
-    tolerances are tight enough to see an error in the physics of that size."""
+    """The same comparison fails for a plant 2 % stiffer (modes 1 % higher): the tolerances
+    see an error in the physics of that size (measured: correlation 0.47, q 2.2 % of the
+    travel)."""
     exu, _ = pulse_runs
-    p = PlantParams(alpha=0.0, E=1.05 * 210e9, n_el_crank=4, n_el_coupler=4, n_el_follower=8)
+    p = PlantParams(alpha=0.0, E=1.02 * 210e9, n_el_crank=4, n_el_coupler=4, n_el_follower=8)
     plant = PlantEmulator(p, ActuatorSensorConfig(tau_max_nm=5.0))
-    chord = [u10_chord(plant.model, plant.x)]
+    out = [sample(plant)]
     for k in range(1000):
         plant.step(float(PULSE[k]) if k < len(PULSE) else 0.0, DT_S)
-        chord.append(u10_chord(plant.model, plant.x))
-    assert np.corrcoef(chord, exu.u10_chord)[0, 1] < TOL["corr_min"]
+        out.append(sample(plant))
+    q, chord = np.array(out).T
+    dev = deviation(q, chord, exu.q, exu.u10_chord)
+    assert dev["corr"] < TOL["corr_min"]
+    assert dev["q_pct_travel"] > TOL["q_pct_travel"]
