@@ -195,16 +195,12 @@ def simulate(mech: ExudynMechanism, torque, t_end_s: float, dt_sample_s: float =
                                  loadVectorUserFunction=hub_torque))
     pos = exu.OutputVariableType.Position
     coords = exu.OutputVariableType.Coordinates
-    sensors = {
-        "hub": mbs.AddSensor(SensorNode(nodeNumber=crank[0], outputVariableType=coords,
-                                        storeInternal=True)),
-        "D": mbs.AddSensor(SensorNode(nodeNumber=follower[0], outputVariableType=pos,
-                                      storeInternal=True)),
-        "M": mbs.AddSensor(SensorNode(nodeNumber=follower[p.n_follower // 2],
-                                      outputVariableType=pos, storeInternal=True)),
-        "C": mbs.AddSensor(SensorNode(nodeNumber=follower[-1], outputVariableType=pos,
-                                      storeInternal=True)),
-    }
+    def sensor(node, kind):   # kept in memory, no files written
+        return mbs.AddSensor(SensorNode(nodeNumber=node, outputVariableType=kind,
+                                        storeInternal=True, writeToFile=False))
+
+    sensors = {"hub": sensor(crank[0], coords), "D": sensor(follower[0], pos),
+               "M": sensor(follower[p.n_follower // 2], pos), "C": sensor(follower[-1], pos)}
     mbs.Assemble()
 
     s = exu.SimulationSettings()

@@ -8,10 +8,12 @@ at q = 0, undeformed; the hub torque is held over each 1 ms period; damping is t
 stiffness-proportional ``beta`` only (``alpha = 0`` on both sides: Exudyn has no counterpart of
 the ERLS's mass-proportional term).
 
-Compared: the encoder angle q (the crank's rotation at the hub) within 1 % of the travel, and
-``u10_chord`` (the follower's mid-span distance from its chord D-C) with correlation >= 0.99
-and RMS within 3 %, on a 4 / 4 / 8 mesh of ours. The paper's 1 / 1 / 2 mesh is compared too;
-its deviation is printed and recorded (``record_property``), not asserted.
+Two cases: (a) 5 N m for 3 ms from rest, 1 s; (b) a large move to about 120 deg, across our
+plant's switch of ERLS chart, 0.8 s. Compared: the encoder angle q (the crank's rotation at
+the hub) within 1 % of the travel, and ``u10_chord`` (the follower's mid-span distance from
+its chord D-C) with correlation >= 0.99 and RMS within 3 %, on a 4 / 4 / 8 mesh of ours.
+The paper's 1 / 1 / 2 mesh is compared too; its deviation is printed and recorded
+(``record_property``), not asserted.
 """
 from __future__ import annotations
 
@@ -34,14 +36,16 @@ TOL = {
     "corr_min": 0.99,
     "rms_rel": 0.03,
 }
-#: the pulse of the paper's Fig. 5 / our model-accuracy study
+#: case (a): the 5 N m / 3 ms pulse of the model-accuracy study
 PULSE = np.full(3, 5.0)
-#: a large move, about 0 -> 120 deg: +2 N m for 175 ms, -2 N m for 188 ms, then zero torque
+#: case (b), a large move, about 0 -> 120 deg: +2 N m for 175 ms, -2 N m for 188 ms, then
+#: zero torque
 LARGE_MOVE = np.r_[np.full(175, 2.0), np.full(188, -2.0)]
 
 
 def ours(mesh: tuple[int, int, int], torque: np.ndarray, t_end_s: float):
-    """Our emulator under ``torque`` (held per ms): ``(q, u10_chord)`` sampled every ms."""
+    """Our emulator under ``torque`` (held per ms): ``(q, u10_chord)`` sampled every ms and the
+    number of chart switches it made."""
     p = PlantParams(alpha=0.0, n_el_crank=mesh[0], n_el_coupler=mesh[1], n_el_follower=mesh[2])
     plant = PlantEmulator(p, ActuatorSensorConfig(tau_max_nm=float(np.max(np.abs(torque)))))
     n_steps = int(round(t_end_s / DT_S))
@@ -51,7 +55,7 @@ def ours(mesh: tuple[int, int, int], torque: np.ndarray, t_end_s: float):
     for k in range(n_steps):
         plant.step(float(torque[k]) if k < len(torque) else 0.0, DT_S)
         q[k + 1], chord[k + 1] = sample(plant)
-    return q, chord
+    return q, chord, plant.n_chart_switches
 
 
 def sample(plant: PlantEmulator) -> tuple[float, float]:
@@ -80,7 +84,7 @@ def pulse_runs():
 
 
 def check(label, mesh, torque, exu, record_property, assert_it: bool):
-    q, chord = ours(mesh, torque, exu.t[-1])
+    q, chord, n_switches = ours(mesh, torque, exu.t[-1])
     dev = deviation(q, chord, exu.q, exu.u10_chord)
     msg = (f"{label}, ours {mesh[0]}/{mesh[1]}/{mesh[2]} vs Exudyn: travel "
            f"{dev['travel_deg']:.1f} deg, q {dev['q_pct_travel']:.3f} % of it, u10_chord "
@@ -92,6 +96,7 @@ def check(label, mesh, torque, exu, record_property, assert_it: bool):
         assert dev["q_pct_travel"] <= TOL["q_pct_travel"], msg
         assert dev["corr"] >= TOL["corr_min"], msg
         assert abs(dev["rms_ratio"] - 1.0) <= TOL["rms_rel"], msg
+    dev["chart_switches"] = n_switches
     return dev
 
 
@@ -121,7 +126,8 @@ def test_large_move_agrees_with_exudyn(large_move_run, record_property):
     # the move reaches about 120 deg and stays inside the crank's travel (163 deg)
     assert math.radians(110) < np.max(exu.q) < math.radians(160)
     assert np.min(exu.q) > -math.radians(1)
-    check("large_move", (4, 4, 8), LARGE_MOVE, exu, record_property, assert_it=True)
+    dev = check("large_move", (4, 4, 8), LARGE_MOVE, exu, record_property, assert_it=True)
+    assert dev["chart_switches"] >= 1      # the comparison covers a change of chart
 
 
 def test_large_move_of_the_papers_mesh_is_reported(large_move_run, record_property):
