@@ -126,3 +126,21 @@ def test_chart_map_refuses_a_chart_singular_at_the_configuration():
     x[-1] = math.pi / 2
     with pytest.raises(DeadPointError):
         chart_map(bx, by, x)
+
+
+def test_default_integrator_keeps_the_undamped_energy_within_half_a_percent_over_2_s():
+    """alpha = beta = 0, the 5 N m / 3 ms pulse, then 2 s free: the total energy stays within
+    0.5 % of its value after the pulse (measured: largest deviation 0.15 %, which is the ERLS
+    equations' own drift: the exact propagator of the frozen system converges to it)."""
+    plant = PlantEmulator(PlantParams(alpha=0.0, beta=0.0))
+    model = plant.model
+    for _ in range(3):
+        plant.step(5.0, DT_S)
+    e0 = model.kinetic_energy(plant.x) + model.elastic_energy(plant.x)
+    dev = 0.0
+    for _ in range(2000):
+        plant.step(0.0, DT_S)
+        m = plant.model
+        dev = max(dev, abs((m.kinetic_energy(plant.x) + m.elastic_energy(plant.x)) / e0 - 1.0))
+    assert math.degrees(plant.true_outputs()[0]) > 30.0        # the crank travelled
+    assert dev < 5e-3, dev

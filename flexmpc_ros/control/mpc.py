@@ -281,6 +281,9 @@ class MpcConfig:
     osqp_scaling: int = _f(0, "OSQP Ruiz equilibration passes (0: the QP is already "
                            "equilibrated here)", "", 0, 100)
     adaptive_rho: bool = _f(True, "OSQP adapts rho (refactorizes when it does)")
+    adaptive_rho_interval: int = _f(25, "OSQP iterations between rho adaptations (fixed, so "
+                                    "that a run is reproducible: OSQP's 0 derives it from the "
+                                    "measured setup time)", "", 1, 10**6)
     polish: bool = _f(False, "OSQP solution polishing (exact active set; slower)")
     warm_start: bool = _f(True, "warm-start OSQP from its previous solution")
     qp_variables: str = _f("levels", "the solver's variables: 'levels' (the torques "
@@ -970,6 +973,7 @@ class MpcController:
             alpha=cfg.alpha,
             scaling=cfg.osqp_scaling,
             adaptive_rho=cfg.adaptive_rho,
+            adaptive_rho_interval=cfg.adaptive_rho_interval,
             polishing=cfg.polish,
             warm_starting=cfg.warm_start,
         )
