@@ -104,8 +104,8 @@
     mpc.hp: 55
     mpc.hc: 5
     mpc.w_q: 1.0
-    mpc.w_u10: 1000.0
-    mpc.w_dtau: 0.1
+    mpc.w_u10: 1500.0
+    mpc.w_dtau: 0.15
     mpc.w_tau: 0.0
     mpc.tau_max_nm: 5.0
     mpc.dtau_max_nm: 5.0

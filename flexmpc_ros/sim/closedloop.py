@@ -34,15 +34,16 @@ PLANT_DT_S = 1e-3
 def default_mpc_config(dt_s: float = 1e-3) -> MpcConfig:
     """The MPC tuning for scenario S0 at control period ``dt_s``.
 
-    1 kHz: Hp 55, Hc 5, a terminal LQ cost on the state and the held torque, with the move
-    weight and the tail's input weight tuned on the nonlinear plant for the paper's u10_erls
-    (a grid over w_u10, w_dtau and terminal_r on S0 and the robustness cases; docs/design.md).
+    1 kHz: Hp 55, Hc 5, a terminal LQ cost on the state and the held torque, with the
+    deflection weight, the move weight and the tail's input weight tuned on the nonlinear
+    plant for the paper's u10_erls (a grid over w_u10, w_dtau and terminal_r on S0 and the
+    robustness cases: the paper's Table 2 row beaten with the fewest unstable cases).
     100 Hz (any period of 5 ms or more): Hp 55 and Hc 5 *steps* (550 ms of prediction) with a
     lighter move weight and a faster tail, tuned the same way.
     """
     if dt_s >= 5e-3:
         return MpcConfig(hp=55, hc=5, w_u10=1e3, w_dtau=0.01, terminal_r=6.0)
-    return MpcConfig(hp=55, hc=5, w_u10=1e3, w_dtau=0.1, terminal_r=400.0)
+    return MpcConfig(hp=55, hc=5, w_u10=1.5e3, w_dtau=0.15, terminal_r=400.0)
 
 
 def default_observer_config(dt_s: float = 1e-3) -> ObserverConfig:
