@@ -16,9 +16,10 @@ import time
 import numpy as np
 import pytest
 
-#: plant step median [us] of the machine this project's realtime budget is measured on
-#: (README, Performance: 33-35 us), and the slowdown beyond which a 1 kHz graph has no headroom
-REFERENCE_STEP_US = 34.0
+#: plant step median [us] of the machine this project's realtime budget is measured on, at
+#: the default accuracy (four Pade sub-steps, both vibration outputs; README, Performance),
+#: and the slowdown beyond which a 1 kHz graph has no headroom
+REFERENCE_STEP_US = 37.0
 MAX_SLOWDOWN = 1.6
 
 

@@ -181,7 +181,8 @@ class PlantNode(FlexNode):
         blocks = build_blocks(replace(self.scenario, controller="none"))
         self.plant = blocks.plant
         fast = cfg.integrator == "fast" or (cfg.integrator == "auto" and self.realtime)
-        self.plant.integrator.corrector = not fast
+        for integ in self.plant.integrators.values():     # every chart's
+            integ.corrector = not fast
         self.model = self.plant.model
         self.dt_s = PLANT_DT_S
         self.dt_ns = int(round(PLANT_DT_S * 1e9))
