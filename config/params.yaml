@@ -128,7 +128,7 @@
     mpc.alpha: 1.6
     mpc.osqp_scaling: 0
     mpc.adaptive_rho: true
-    mpc.adaptive_rho_interval: 25
+    mpc.adaptive_rho_interval: 50
     mpc.polish: false
     mpc.warm_start: true
     mpc.qp_variables: "levels"

@@ -281,7 +281,7 @@ class MpcConfig:
     osqp_scaling: int = _f(0, "OSQP Ruiz equilibration passes (0: the QP is already "
                            "equilibrated here)", "", 0, 100)
     adaptive_rho: bool = _f(True, "OSQP adapts rho (refactorizes when it does)")
-    adaptive_rho_interval: int = _f(25, "OSQP iterations between rho adaptations (fixed, so "
+    adaptive_rho_interval: int = _f(50, "OSQP iterations between rho adaptations (fixed, so "
                                     "that a run is reproducible: OSQP's 0 derives it from the "
                                     "measured setup time)", "", 1, 10**6)
     polish: bool = _f(False, "OSQP solution polishing (exact active set; slower)")
