@@ -17,6 +17,7 @@
 """
 from __future__ import annotations
 
+import contextlib
 import gc
 import inspect
 import math
@@ -456,6 +457,7 @@ def run_node(factory: Callable[[], FlexNode | tuple[FlexNode, ...]],
         rc = exit_code()
     finally:
         try:
+            _wait_for_acks(nodes)
             for n in nodes:
                 try:
                     n.close()
@@ -466,6 +468,29 @@ def run_node(factory: Callable[[], FlexNode | tuple[FlexNode, ...]],
             for s, h in old.items():
                 signal.signal(s, h)
     return rc
+
+
+#: How long a process that stops waits, over all its publishers, for its reliable readers to
+#: acknowledge what it published [s].
+ACK_WAIT_S = 1.0
+
+
+def _wait_for_acks(nodes) -> None:
+    """Before a node's writers go away, let its reliable readers take what they still lack.
+
+    A reader that fell behind (the recorder on a loaded machine) is repaired by resends from the
+    writer's history; once the process exits that history is gone and the tail of the run would
+    be lost from the recording without any reader noticing. Bounded by :data:`ACK_WAIT_S` in
+    all, so a dead reader cannot hold a stop up.
+    """
+    deadline = time.monotonic() + ACK_WAIT_S
+    for n in nodes:
+        for pub in list(n.publishers):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            with contextlib.suppress(Exception):
+                pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
 
 
 def _prog() -> str:
