@@ -620,8 +620,9 @@ def test_recording_path_checks_leave_devices_alone(tmp_path):
 
 
 def test_injector_thread_helper_gives_up_after_its_timeout():
-    """A participant whose creation blocks (seen once after a kill -9) must not hang the
-    injector: the helper raises TimeoutError and leaves the thread behind."""
+    """A participant whose creation blocks (possible after a kill -9, while the killed one's
+    shared-memory port is not yet found stale) must not hang the injector: the helper raises
+    TimeoutError and leaves the thread behind."""
     import threading
     import time
 
