@@ -13,7 +13,6 @@ plant periods) and its true state is logged every plant period.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
@@ -395,6 +394,3 @@ def scenario_from_dict(d: dict) -> Scenario:
         kw["perturb"] = tuple(sorted(kw["perturb"].items()))
     return Scenario(**kw)
 
-
-def to_json(obj) -> str:
-    return json.dumps(obj, sort_keys=True, default=float)
