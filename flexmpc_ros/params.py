@@ -6,7 +6,7 @@ dataclasses (field ``metadata``: ``doc``, ``unit``, ``min``, ``max``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 
 import numpy as np
 
@@ -50,6 +50,34 @@ def validate_fields(obj) -> None:
 
 #: The elastic coordinates that may be held at zero to define the ERLS (docs/model.md).
 ERLS_CHOICES = ("B_y", "B_x", "A_rotation")
+
+
+def value_kind(value) -> str:
+    """``"bool"``, ``"int"``, ``"float"`` or ``"str"``: the parameter kind of a value (the ROS
+    parameter type a configuration field is declared with, and a study file's value type)."""
+    if isinstance(value, bool):
+        return "bool"
+    if isinstance(value, int):
+        return "int"
+    if isinstance(value, float):
+        return "float"
+    if isinstance(value, str):
+        return "str"
+    raise TypeError(f"unsupported config field type {type(value).__name__}")
+
+
+def field_kinds(cls) -> dict[str, str]:
+    """``{field: "bool" | "int" | "float" | "str"}`` of a config dataclass (from its defaults)."""
+    return {f.name: value_kind(field_default(f)) for f in fields(cls)}
+
+
+def field_default(f):
+    """The default of a dataclass field (from its default or default factory)."""
+    if f.default is not MISSING:
+        return f.default
+    if f.default_factory is not MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    raise TypeError(f"config field {f.name} has no default")
 
 
 @dataclass(frozen=True)

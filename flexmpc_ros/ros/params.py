@@ -36,26 +36,10 @@ from rcl_interfaces.msg import (
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from ..params import field_default, field_kinds, value_kind  # noqa: F401 (P.field_kinds)
+
 _INT64_MAX = 2**63 - 1
 _DOUBLE_MAX = sys.float_info.max
-
-
-def value_kind(value) -> str:
-    """``"bool"``, ``"int"``, ``"float"`` or ``"str"``: the parameter kind of a value."""
-    return _kind(value)
-
-
-def _kind(value) -> str:
-    if isinstance(value, bool):
-        return "bool"
-    if isinstance(value, int):
-        return "int"
-    if isinstance(value, float):
-        return "float"
-    if isinstance(value, str):
-        return "str"
-    raise TypeError(f"unsupported config field type {type(value).__name__}")
-
 
 _ROS_TYPE = {
     "bool": ParameterType.PARAMETER_BOOL,
@@ -63,19 +47,6 @@ _ROS_TYPE = {
     "float": ParameterType.PARAMETER_DOUBLE,
     "str": ParameterType.PARAMETER_STRING,
 }
-
-
-def field_kinds(cls) -> dict[str, str]:
-    """``{field: "bool" | "int" | "float" | "str"}`` of a config dataclass (from its defaults)."""
-    return {f.name: _kind(_default(f)) for f in dataclasses.fields(cls)}
-
-
-def _default(f: dataclasses.Field):
-    if f.default is not dataclasses.MISSING:
-        return f.default
-    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-        return f.default_factory()  # type: ignore[misc]
-    raise TypeError(f"config field {f.name} has no default")
 
 
 def describe(md, kind: str, read_only: bool, name: str) -> ParameterDescriptor:
@@ -176,8 +147,8 @@ class ConfigParameters:
         self._kinds: dict[str, str] = {}
         self._names: dict[str, str] = {}  # parameter name -> field name
         for name, f in self._fields.items():
-            value = _default(f) if defaults is None else getattr(defaults, name)
-            kind = _kind(value)
+            value = field_default(f) if defaults is None else getattr(defaults, name)
+            kind = value_kind(value)
             self._kinds[name] = kind
             pname = prefix + name
             self._names[pname] = name
@@ -284,7 +255,7 @@ def format_parameter_value(kind: str, text: str) -> str:
 
 def ros_value_text(value) -> str:
     """A Python value as ``-p name:=value`` text that ROS reads back as the same value/type."""
-    kind = _kind(value)
+    kind = value_kind(value)
     if kind == "bool":
         return "true" if value else "false"
     if kind == "float":

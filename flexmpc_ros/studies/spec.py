@@ -39,14 +39,14 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import MISSING, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 from flexmpc_ros.control.mpc import MpcConfig
 from flexmpc_ros.control.observer import ObserverConfig
 from flexmpc_ros.control.pid import PidConfig
 from flexmpc_ros.model.erls import VIBRATION_OUTPUTS
-from flexmpc_ros.params import PERTURBABLE
+from flexmpc_ros.params import PERTURBABLE, field_kinds
 from flexmpc_ros.sim.closedloop import CONTROLLERS
 from flexmpc_ros.sim.metrics import CHORD_KEYS, CHORD_PREFIX, METRIC_KEYS
 
@@ -77,20 +77,6 @@ class StudyError(ValueError):
     """A study file that cannot be run; the message starts with the field at fault."""
 
 
-def _config_kind(cls, name: str) -> str | None:
-    for f in fields(cls):
-        if f.name == name:
-            d = f.default if f.default is not MISSING else None
-            if isinstance(d, bool):
-                return "bool"
-            if isinstance(d, int):
-                return "int"
-            if isinstance(d, float):
-                return "float"
-            return "str"
-    return None
-
-
 def parameter_kind(name: str) -> str | None:
     """The kind of study parameter ``name`` (``factor``, ``float``, ``int``, ``bool``,
     ``str``, ``mesh``), or None if there is no such parameter."""
@@ -100,7 +86,7 @@ def parameter_kind(name: str) -> str | None:
         return SCENARIO_FIELDS[name]
     prefix, dot, rest = name.partition(".")
     if dot and prefix in CONFIGS:
-        return _config_kind(CONFIGS[prefix], rest)
+        return field_kinds(CONFIGS[prefix]).get(rest)
     return None
 
 
