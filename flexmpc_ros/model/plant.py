@@ -45,6 +45,8 @@ class PlantSnapshot:
 
 #: The entries of :attr:`PlantSnapshot.outputs` (and of the compiled step's outputs).
 OUTPUTS = ("q", "u10_local", "u9_local", "u10_erls", "u10_chord")
+#: Where :meth:`PlantEmulator.measure`'s entries are in :data:`OUTPUTS`.
+_MEASURED_ROWS = [OUTPUTS.index(name) for name in ("q",) + VIBRATION_OUTPUTS]
 
 
 class PlantFault(RuntimeError):
@@ -173,7 +175,7 @@ class PlantEmulator:
 
     def _set_true_outputs(self, y5: np.ndarray) -> None:
         self._y_all = y5                  # the layout of the compiled step's outputs
-        self._y_true = y5[[0, 3, 4]]
+        self._y_true = y5[_MEASURED_ROWS]
         self._y_true_of = self.x          # the state they belong to
 
     def _noisy(self, y: np.ndarray) -> np.ndarray:
@@ -243,8 +245,9 @@ class PlantEmulator:
                 model.angles(x_new[-1])
                 y = self._outputs_of(x_new, model)
             x_src = x_new
-            if self._switch is not None and self._switch.target(chart, x_new[-1]) != chart:
+            if self._switch is not None:
                 chart = self._switch.target(chart, x_new[-1])
+            if chart != self.chart:
                 x_new, acc = self._in_chart(chart, x_new, self.x, dt_s)
                 model = self.models[chart]
                 y = self._outputs_of(x_new, model)
