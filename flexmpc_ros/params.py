@@ -1,83 +1,18 @@
 """Parameters of the flexible four-link mechanism (paper Table 1 plus the spec's additions).
 
 All defaults live here, once. ROS parameters and command-line options are declared from these
-dataclasses (field ``metadata``: ``doc``, ``unit``, ``min``, ``max``).
+dataclasses (fields declared with :func:`flexmpc_ros.config.config_field`).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import MISSING, dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 
-import numpy as np
-
-
-def _f(default, doc: str, unit: str = "", lo: float | None = None, hi: float | None = None):
-    md = {"doc": doc, "unit": unit}
-    if lo is not None:
-        md["min"] = lo
-    if hi is not None:
-        md["max"] = hi
-    return field(default=default, metadata=md)
-
-
-def validate_fields(obj) -> None:
-    """Check every field against its ``min``/``max`` metadata; ``ValueError`` names the bound.
-
-    Numeric fields must be finite; integer fields must be integers.
-    """
-    for f in fields(obj):
-        v = getattr(obj, f.name)
-        md = f.metadata
-        if isinstance(f.default, bool) or isinstance(v, (str, tuple)) or v is None:
-            continue
-        if isinstance(f.default, int) and not isinstance(v, (int, np.integer)):
-            raise ValueError(f"{type(obj).__name__}.{f.name} must be an integer, got {v!r}")
-        if not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
-            raise ValueError(f"{type(obj).__name__}.{f.name} must be a finite number, got {v!r}")
-        if "min" in md and v < md["min"]:
-            raise ValueError(
-                f"{type(obj).__name__}.{f.name} must be >= "
-                f"{md['min']} {md.get('unit', '')}".rstrip()
-                + f", got {v!r}"
-            )
-        if "max" in md and v > md["max"]:
-            raise ValueError(
-                f"{type(obj).__name__}.{f.name} must be <= "
-                f"{md['max']} {md.get('unit', '')}".rstrip()
-                + f", got {v!r}"
-            )
-
+from flexmpc_ros.config import config_field as _f
+from flexmpc_ros.config import validate_fields
 
 #: The elastic coordinates that may be held at zero to define the ERLS (docs/model.md).
 ERLS_CHOICES = ("B_y", "B_x", "A_rotation")
-
-
-def value_kind(value) -> str:
-    """``"bool"``, ``"int"``, ``"float"`` or ``"str"``: the parameter kind of a value (the ROS
-    parameter type a configuration field is declared with, and a study file's value type)."""
-    if isinstance(value, bool):
-        return "bool"
-    if isinstance(value, int):
-        return "int"
-    if isinstance(value, float):
-        return "float"
-    if isinstance(value, str):
-        return "str"
-    raise TypeError(f"unsupported config field type {type(value).__name__}")
-
-
-def field_kinds(cls) -> dict[str, str]:
-    """``{field: "bool" | "int" | "float" | "str"}`` of a config dataclass (from its defaults)."""
-    return {f.name: value_kind(field_default(f)) for f in fields(cls)}
-
-
-def field_default(f):
-    """The default of a dataclass field (from its default or default factory)."""
-    if f.default is not MISSING:
-        return f.default
-    if f.default_factory is not MISSING:  # type: ignore[misc]
-        return f.default_factory()  # type: ignore[misc]
-    raise TypeError(f"config field {f.name} has no default")
 
 
 @dataclass(frozen=True)
@@ -104,18 +39,14 @@ class PlantParams:
     n_el_coupler: int = _f(1, "finite elements on the coupler", "", 1, 16)
     n_el_follower: int = _f(2, "finite elements on the follower (even: a node at mid-span)",
                             "", 2, 16)
-    erls_zeroed: str = field(default="B_y", metadata={
-        "doc": "elastic coordinate held at zero to define the ERLS: 'B_y' (Y translation of the "
-               "crank tip B: q is the crank's chord angle, the default; the emulator switches "
-               "to 'B_x' where the crank is near vertical), 'B_x' or 'A_rotation' (the spec's "
-               "choice: q is the hub angle); see docs/model.md", "unit": ""})
+    erls_zeroed: str = _f("B_y", "elastic coordinate held at zero to define the ERLS: 'B_y' "
+                          "(Y translation of the crank tip B: q is the crank's chord angle, the "
+                          "default; the emulator switches to 'B_x' where the crank is near "
+                          "vertical), 'B_x' or 'A_rotation' (the spec's choice: q is the hub "
+                          "angle); see docs/model.md", choices=ERLS_CHOICES)
 
     def __post_init__(self):
         validate_fields(self)
-        if self.erls_zeroed not in ERLS_CHOICES:
-            raise ValueError(
-                f"PlantParams.erls_zeroed must be one of {ERLS_CHOICES}, got {self.erls_zeroed!r}"
-            )
         if self.n_el_follower % 2:
             raise ValueError(
                 f"PlantParams.n_el_follower must be even (the sensor node sits at mid-span), "
@@ -140,8 +71,43 @@ class PlantParams:
         return replace(self, **{k: getattr(self, k) * float(v) for k, v in factors.items()})
 
 
+def _plant_factor(name: str):
+    return _f(1.0, f"factor on the true plant's {name} (the controllers keep the nominal model)",
+              "", 1e-3, 1e3, expects="a positive factor")
+
+
+@dataclass(frozen=True)
+class Perturbations:
+    """Factors on the true plant's parameters (1: nominal); the controllers keep the nominal
+    model. The plant node declares them as ``perturb.*``; ``Scenario.perturb`` holds the
+    factors other than 1 (:func:`perturbations_of`)."""
+
+    E: float = _plant_factor("E")
+    J: float = _plant_factor("J")
+    A: float = _plant_factor("A")
+    m: float = _plant_factor("m")
+    L1: float = _plant_factor("L1")
+    L2: float = _plant_factor("L2")
+    L3: float = _plant_factor("L3")
+    L4: float = _plant_factor("L4")
+    alpha: float = _plant_factor("alpha")
+    beta: float = _plant_factor("beta")
+    J_m: float = _plant_factor("J_m")
+    torque_gain: float = _f(1.0, "factor on the applied torque (actuator gain error)", "",
+                            1e-3, 1e3, expects="a positive factor")
+
+    def __post_init__(self):
+        validate_fields(self)
+
+
 #: Physical parameters that ``--perturb NAME=FACTOR`` may scale.
-PERTURBABLE = ("E", "J", "A", "m", "L1", "L2", "L3", "L4", "alpha", "beta", "J_m")
+PERTURBABLE = tuple(f.name for f in fields(Perturbations) if f.name != "torque_gain")
+
+
+def perturbations_of(p: Perturbations) -> tuple[tuple[str, float], ...]:
+    """``Scenario.perturb`` from a :class:`Perturbations` (factors equal to 1 left out)."""
+    return tuple((f.name, float(getattr(p, f.name))) for f in fields(p)
+                 if getattr(p, f.name) != 1.0)
 
 
 @dataclass(frozen=True)

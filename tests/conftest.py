@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 #: plant step median [us] of the machine this project's realtime budget is measured on, at
-#: the default accuracy (four Pade sub-steps, both vibration outputs; README, Performance),
+#: the default accuracy (four Pade sub-steps, both vibration outputs; docs/performance.md),
 #: and the slowdown beyond which a 1 kHz graph has no headroom
 REFERENCE_STEP_US = 37.0
 MAX_SLOWDOWN = 1.6

@@ -17,8 +17,7 @@ from flexmpc_ros.analysis.runs import (
     run_summary,
 )
 from flexmpc_ros.cli import main
-from flexmpc_ros.recording import messages as M
-from flexmpc_ros.recording import topics as T
+from flexmpc_ros.recording import messages, topics
 from flexmpc_ros.recording.bag import BagWriter
 from flexmpc_ros.recording.reader import read_run
 from flexmpc_ros.sim.metrics import METRIC_KEYS, compute_metrics
@@ -51,21 +50,24 @@ def write_inprocess_run(path: Path, *, n: int = 400, dt_s: float = 5e-3, metadat
     md.update(metadata or {})
     with BagWriter(path) as bag:
         bag.add_run_metadata(md)
-        bag.write(T.REFERENCE, M.joint_state(0, T.COMMAND_NAMES, [0.5]), 0)
+        bag.write(topics.REFERENCE, messages.joint_state(0, topics.COMMAND_NAMES, [0.5]), 0)
         for k in range(n):
             ns = int(round(t[k] * 1e9))
-            bag.write(T.MEASUREMENT,
-                      M.joint_state(ns, T.MEASUREMENT_NAMES, [q[k], u10[k], 0.5 * u10[k]]), ns)
+            bag.write(topics.MEASUREMENT,
+                      messages.joint_state(ns, topics.MEASUREMENT_NAMES, [q[k], u10[k],
+                                                                          0.5 * u10[k]]), ns)
             if with_plant_state:
-                pos = np.zeros(len(T.PLANT_STATE_NAMES))
-                pos[0], pos[T.PLANT_STATE_NAMES.index("u10_erls")] = q[k], u10[k]
-                pos[T.PLANT_STATE_NAMES.index("u10_chord")] = 0.5 * u10[k]
-                eff = np.zeros(len(T.PLANT_STATE_NAMES))
+                pos = np.zeros(len(topics.PLANT_STATE_NAMES))
+                pos[0], pos[topics.PLANT_STATE_NAMES.index("u10_erls")] = q[k], u10[k]
+                pos[topics.PLANT_STATE_NAMES.index("u10_chord")] = 0.5 * u10[k]
+                eff = np.zeros(len(topics.PLANT_STATE_NAMES))
                 eff[0] = tau[k]
-                bag.write(T.PLANT_STATE, M.joint_state(ns, T.PLANT_STATE_NAMES, pos, pos, eff), ns)
-            bag.write(T.TORQUE_COMMAND, M.joint_state(ns, T.COMMAND_NAMES, effort=[tau[k]]), ns)
+                bag.write(topics.PLANT_STATE, messages.joint_state(ns, topics.PLANT_STATE_NAMES,
+                                                                   pos, pos, eff), ns)
+            bag.write(topics.TORQUE_COMMAND, messages.joint_state(ns, topics.COMMAND_NAMES,
+                                                                  effort=[tau[k]]), ns)
             if k % 20 == 0:
-                bag.write(T.DIAGNOSTICS, M.diagnostic_array(ns, [
+                bag.write(topics.DIAGNOSTICS, messages.diagnostic_array(ns, [
                     {"name": "flexmpc/controller", "values": {"qp_iterations": 7}}]), ns)
     return {"t": t, "q": q, "u10": u10, "tau": tau, "metadata": md}
 
@@ -73,9 +75,9 @@ def write_inprocess_run(path: Path, *, n: int = 400, dt_s: float = 5e-3, metadat
 def write_realtime_run(path: Path, *, diag_values=None) -> dict:
     """200 plant ticks of 1 ms with known holes, a lost tick, late and slow commands.
 
-    Written as recordings were before plant_state carried the applied command: with an
-    ``/flexmpc/applied_command`` topic of its own (the reader still takes those)."""
-    old_names = T.PLANT_STATE_NAMES[:-1]
+    Written in the layout without the ``crank_command`` joint in plant_state: with an
+    ``/flexmpc/applied_command`` topic of its own, which the reader also takes."""
+    old_names = topics.PLANT_STATE_NAMES[:-1]
     n, t0 = 200, 10**9
     t, q, u10, tau = _hand_made_response(n, 1e-3)
     drop_all, drop_meas, drop_ps = {100}, {10, 20, 30}, {40}
@@ -84,31 +86,34 @@ def write_realtime_run(path: Path, *, diag_values=None) -> dict:
     ages[50:55] = 3e-3  # commands three ticks old
     latency_us = []
     with BagWriter(path) as bag:
-        bag.add_topic(T.APPLIED_COMMAND, T.JOINT_STATE)
+        bag.add_topic(topics.APPLIED_COMMAND, topics.JOINT_STATE)
         bag.add_run_metadata({"controller": "mpc", "fc_hz": 1000.0, "mode": "realtime"})
-        bag.write(T.REFERENCE, M.joint_state(t0, T.COMMAND_NAMES, [0.5]), t0)
+        bag.write(topics.REFERENCE, messages.joint_state(t0, topics.COMMAND_NAMES, [0.5]), t0)
         for k in range(n):
             if k in drop_all:
                 continue
             ns = t0 + k * MS
             if k not in drop_meas:
                 y = [q[k], u10[k], 0.5 * u10[k]]
-                bag.write(T.MEASUREMENT, M.joint_state(ns, T.MEASUREMENT_NAMES, y), ns + 50_000)
+                bag.write(topics.MEASUREMENT, messages.joint_state(ns, topics.MEASUREMENT_NAMES,
+                                                                   y), ns + 50_000)
                 lat = 1500 if k in (60, 61) else 300  # [us]
                 latency_us.append(lat)
-                bag.write(T.TORQUE_COMMAND, M.joint_state(ns, T.COMMAND_NAMES, effort=[tau[k]]),
+                bag.write(topics.TORQUE_COMMAND, messages.joint_state(ns, topics.COMMAND_NAMES,
+                                                                      effort=[tau[k]]),
                           ns + lat * 1000)
             if k not in drop_ps:
                 pos = np.zeros(len(old_names))
                 pos[0], pos[old_names.index("u10_local")] = q[k], u10[k]
                 eff = np.zeros(len(old_names))
                 eff[0] = tau[k]
-                bag.write(T.PLANT_STATE, M.joint_state(ns, old_names, pos, (), eff),
+                bag.write(topics.PLANT_STATE, messages.joint_state(ns, old_names, pos, (), eff),
                           ns + 60_000)
-            bag.write(T.APPLIED_COMMAND,
-                      M.joint_state(ns, T.COMMAND_NAMES, [ages[k]], effort=[tau[k]]), ns + 70_000)
+            bag.write(topics.APPLIED_COMMAND,
+                      messages.joint_state(ns, topics.COMMAND_NAMES, [ages[k]],
+                                           effort=[tau[k]]), ns + 70_000)
         for name, values in (diag_values or {}).items():
-            bag.write(T.DIAGNOSTICS, M.diagnostic_array(t0 + n * MS, [
+            bag.write(topics.DIAGNOSTICS, messages.diagnostic_array(t0 + n * MS, [
                 {"name": name, "values": values}]), t0 + n * MS)
     return {"latency_us": np.array(latency_us, float)}
 
@@ -170,7 +175,7 @@ def test_reference_step_time_and_fallbacks(tmp_path):
     p = tmp_path / "ref.mcap"
     with BagWriter(p) as bag:
         for ns, v in ((0, 0.0), (100 * MS, 0.3), (200 * MS, 0.3)):
-            bag.write(T.REFERENCE, M.joint_state(ns, T.COMMAND_NAMES, [v]), ns)
+            bag.write(topics.REFERENCE, messages.joint_state(ns, topics.COMMAND_NAMES, [v]), ns)
     assert reference_step(read_run(p)) == (0.3, 0.1)
     p2 = tmp_path / "md.mcap"
     with BagWriter(p2) as bag:
@@ -178,7 +183,7 @@ def test_reference_step_time_and_fallbacks(tmp_path):
     assert reference_step(read_run(p2)) == (0.25, 0.05)
     p3 = tmp_path / "none.mcap"
     with BagWriter(p3) as bag:
-        bag.write(T.CLOCK, M.clock(0), 0)
+        bag.write(topics.CLOCK, messages.clock(0), 0)
     with pytest.raises(NoDataError, match="step_rad"):
         reference_step(read_run(p3))
     with pytest.raises(NoDataError, match="at least 2 samples"):
@@ -206,12 +211,12 @@ def test_summary_counts_rates_and_diagnostics(tmp_path):
     p = tmp_path / "s.mcap"
     write_inprocess_run(p, n=401, dt_s=5e-3)
     s = run_summary(read_run(p))
-    meas = s["topics"][T.MEASUREMENT]
-    assert meas["count"] == 401 and meas["type"] == T.JOINT_STATE
+    meas = s["topics"][topics.MEASUREMENT]
+    assert meas["count"] == 401 and meas["type"] == topics.JOINT_STATE
     assert abs(meas["rate_hz"] - 200.0) <= TOL["rate_rel"] * 200.0
     assert meas["qos"] == {"reliability": "reliable", "durability": "volatile",
                            "history": "keep_last", "depth": 10}
-    assert s["topics"][T.REFERENCE]["qos"]["durability"] == "transient_local"
+    assert s["topics"][topics.REFERENCE]["qos"]["durability"] == "transient_local"
     assert s["duration_s"] == pytest.approx(2.0, abs=1e-12)
     assert s["diagnostics"]["flexmpc/controller"]["last_values"] == {"qp_iterations": "7"}
     assert s["message_count"] == 1 + 3 * 401 + 21
@@ -259,10 +264,10 @@ def test_inspect_json_and_plot(tmp_path, capsys):
     assert obj["metrics_error"] is None
     expected = run_metrics(read_run(p))
     assert {k: obj["metrics"][k] for k in METRIC_KEYS} == {k: expected[k] for k in METRIC_KEYS}
-    assert obj["summary"]["topics"][T.PLANT_STATE]["count"] == 400
+    assert obj["summary"]["topics"][topics.PLANT_STATE]["count"] == 400
     assert png.read_bytes()[:8] == PNG_MAGIC
     rc, out, _ = _run_cli(["inspect", str(p)], capsys)
-    assert rc == 0 and "settle_0p02mm_ms" in out and T.MEASUREMENT in out
+    assert rc == 0 and "settle_0p02mm_ms" in out and topics.MEASUREMENT in out
 
 
 def test_compare_table_json_and_plot(tmp_path, capsys):
@@ -306,7 +311,7 @@ def test_cli_errors_and_truncated_input(tmp_path, capsys):
     # a recording without the series: compare prints what it can and fails
     empty = tmp_path / "empty.mcap"
     with BagWriter(empty) as bag:
-        bag.write(T.CLOCK, M.clock(0), 0)
+        bag.write(topics.CLOCK, messages.clock(0), 0)
     rc, out, err = _run_cli(["compare", str(p), str(empty), "--json"], capsys)
     assert rc == 1
     obj = json.loads(out)

@@ -17,6 +17,7 @@ SCRIPT = textwrap.dedent(
     import flexmpc_ros.params, flexmpc_ros.model.erls, flexmpc_ros.model.plant
     import flexmpc_ros.control.observer, flexmpc_ros.control.mpc, flexmpc_ros.control.pid
     import flexmpc_ros.sim.closedloop, flexmpc_ros.sim.metrics, flexmpc_ros.sim.studies
+    import flexmpc_ros.sim.loop, flexmpc_ros.analysis.replay
     import flexmpc_ros.recording.simrec, flexmpc_ros.recording.reader, flexmpc_ros.analysis.runs
     from flexmpc_ros.sim.closedloop import Scenario, simulate
     r = simulate(Scenario(controller="mpc", duration_s=0.05))
@@ -30,7 +31,7 @@ SCRIPT = textwrap.dedent(
 MATH_ONLY = textwrap.dedent(
     """
     import sys
-    import flexmpc_ros.sim.closedloop, flexmpc_ros.sim.studies
+    import flexmpc_ros.sim.closedloop, flexmpc_ros.sim.studies, flexmpc_ros.sim.loop
     bad = [m for m in sys.modules
            if m.split(".")[0] in ("rclpy", "mcap", "mcap_ros2", "matplotlib")]
     assert not bad, bad

@@ -689,8 +689,8 @@ def test_terminal_cost_keeps_the_per_step_work():
     sys = toy_system()
     a = MpcController(sys, MpcConfig(terminal_cost="none"))
     b = MpcController(sys, MpcConfig(terminal_cost="lqr_moves"))
-    assert a._Gz.shape == b._Gz.shape and a._z.shape == b._z.shape
-    assert (a._nv, a._m) == (b._nv, b._m)
+    assert a._qp.Gz.shape == b._qp.Gz.shape and a._z.shape == b._z.shape
+    assert (a._qp.nv, a._qp.n_rows) == (b._qp.nv, b._qp.n_rows)
 
 
 def test_terminal_weight_changes_take_effect_at_the_next_step():
@@ -781,3 +781,33 @@ def test_terminal_cost_on_the_four_bar_model(dt_s):
     BtPA = Bv.T @ P @ Av
     res = Av.T @ P @ Av - BtPA.T @ BtPA / (cfg.terminal_r + (Bv.T @ P @ Bv)[0, 0]) + Q0 - P
     assert np.linalg.norm(res) <= 1e-6 * np.linalg.norm(P)
+
+
+def test_per_step_solver_calls_equal_the_public_osqp_api(monkeypatch):
+    """The backend's per-step update and solve go to OSQP's compiled solver object; without it
+    (the public ``OSQP.update``/``solve`` only) a closed loop gives the very same commands."""
+    from flexmpc_ros.control.mpc import backend
+    from flexmpc_ros.sim.closedloop import Scenario, build_blocks, simulate
+
+    sc = Scenario(duration_s=0.3)
+    assert build_blocks(sc).mpc._solver.direct is not None     # the fast path is in use
+    direct = simulate(sc)
+    monkeypatch.setattr(backend.OsqpBackend, "EXTENSION_API",
+                        backend.OsqpBackend.EXTENSION_API + ("no_such_method",))
+    assert build_blocks(sc).mpc._solver.direct is None
+    public = simulate(sc)
+    np.testing.assert_array_equal(direct.tau_cmd_nm, public.tau_cmd_nm)
+    np.testing.assert_array_equal(direct.qp_iterations, public.qp_iterations)
+
+
+def test_refused_bounds_are_reported_by_the_per_step_update():
+    """OSQP keeps its old data for bounds it refuses (l > u); the backend returns the error
+    code so that the controller falls back instead of applying a stale plan."""
+    from flexmpc_ros.sim.closedloop import Scenario, build_blocks
+
+    solver = build_blocks(Scenario(duration_s=0.01)).mpc._solver
+    l = np.full(solver.m, -1.0)
+    u = np.full(solver.m, 1.0)
+    q = np.zeros(solver.nv)
+    assert solver.update_vectors(q, l, u) == 0
+    assert solver.update_vectors(q, u, l) != 0

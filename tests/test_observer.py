@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from flexmpc_ros.control import observer as observer_module
+from flexmpc_ros.control import riccati as riccati_module
 from flexmpc_ros.control.observer import (
     KalmanObserver,
     ObserverConfig,
@@ -110,7 +110,7 @@ def test_scalar_riccati_and_gain_match_closed_form(alpha, scale):
 def test_doubling_and_scipy_agree_on_toy():
     sys = rigid_flexible_toy()
     obs = KalmanObserver(sys, ObserverConfig(convergence_radius=1.0))
-    P_sda = observer_module._doubling(sys.A, sys.C, obs.Q, obs.R)
+    P_sda = riccati_module._doubling(sys.A, sys.C, obs.Q, obs.R)
     assert np.allclose(P_sda, obs.P, rtol=1e-6, atol=1e-6 * np.abs(obs.P).max())
 
 
@@ -350,3 +350,22 @@ def test_plant_model_observer_converges(disturbance):
     idx = [sys.state_index(name) for name in ("q", "u1", "u10", "u12")]
     rel = np.abs(est[:, idx] - xs[:, idx]) / np.max(np.abs(xs[:, idx]), axis=0)
     assert np.all(rel[25:] < TOL["converge_frac"]), rel[25:].max(axis=0)
+
+
+def test_riccati_solutions_are_reused_for_equal_inputs_only():
+    """The DARE is solved once per distinct input; a stored solution comes back as a copy."""
+    from flexmpc_ros.control import riccati
+
+    rng = np.random.default_rng(3)
+    A = 0.9 * np.eye(4) + 0.01 * rng.standard_normal((4, 4))
+    C = rng.standard_normal((2, 4))
+    Q, R = np.eye(4), np.eye(2)
+    riccati._cache.clear()
+    P1, _ = riccati.solve_filter_riccati(A, C, Q, R)
+    P1[0, 0] = 1e9                                   # the caller's copy, not the stored one
+    P2, _ = riccati.solve_filter_riccati(A, C, Q, R)
+    assert len(riccati._cache) == 1 and P2[0, 0] != 1e9
+    P3, _ = riccati.solve_filter_riccati(A, C, 2 * Q, R)
+    assert len(riccati._cache) == 2 and not np.allclose(P3, P2)
+    res = A @ P2 @ A.T - A @ P2 @ C.T @ np.linalg.solve(C @ P2 @ C.T + R, C @ P2 @ A.T) + Q - P2
+    assert np.linalg.norm(res) < 1e-9 * np.linalg.norm(P2)

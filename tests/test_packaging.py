@@ -19,8 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from flexmpc_ros.ros import ament
-from flexmpc_ros.ros import launcher as L
+from flexmpc_ros.ros import ament, launch
 
 ROOT = Path(__file__).resolve().parents[1]
 PKG = "flexmpc_ros"
@@ -52,7 +51,7 @@ def _site_packages(prefix: Path) -> Path:
 def _env(prefix: Path, domain_id: int) -> dict[str, str]:
     """What sourcing the prefix's setup (colcon) or a prefix install gives: the ament index and
     the package's Python files; this interpreter's environment for the rest."""
-    env = L.child_env(domain_id)
+    env = launch.child_env(domain_id)
     env["AMENT_PREFIX_PATH"] = str(prefix)
     env["PYTHONPATH"] = str(_site_packages(prefix))
     return env
@@ -89,7 +88,7 @@ def _check_executables(prefix: Path, exes) -> dict[str, float]:
     """
     params = prefix / "share" / PKG / "params.yaml"
     times = {}
-    with L.lease_domain() as lease:
+    with launch.lease_domain() as lease:
         env = _env(prefix, lease.domain_id)
         procs = {}
         for exe in exes:
@@ -163,10 +162,10 @@ def test_default_params_file_gives_every_node_declared_parameters_of_their_types
 
     kinds = {bool: "bool", int: "int", float: "float", str: "str"}
     doc = yaml.safe_load((ROOT / "config" / "params.yaml").read_text())
-    assert sorted(doc) == sorted(f"/**/{n}" for n in L.NODES)
-    for node in L.NODES:
+    assert sorted(doc) == sorted(f"/**/{n}" for n in launch.NODES)
+    for node in launch.NODES:
         got = doc[f"/**/{node}"]["ros__parameters"]
-        declared = L.declared_parameters(node) | {"use_sim_time": "bool"}
+        declared = launch.declared_parameters(node) | {"use_sim_time": "bool"}
         for name, v in got.items():
             assert name in declared, f"{node}: {name} is not a parameter of the node"
             assert kinds[type(v)] == declared[name], (
@@ -204,7 +203,12 @@ def test_no_private_modules_of_other_packages_are_imported():
 
 @pytest.mark.slow
 def test_ros2_run_after_colcon_build(tmp_path):
-    """colcon build (colcon-common-extensions from PyPI, this interpreter's setuptools)."""
+    """colcon build (colcon-common-extensions from PyPI, this interpreter's setuptools: the
+    dev extras pin Ubuntu Noble's 68.1.2, older than the 77 that knows ``license``
+    expressions)."""
+    from importlib.metadata import version
+
+    print(f"setuptools {version('setuptools')}")
     src = _source_copy(tmp_path)
     colcon = Path(sys.executable).with_name("colcon")
     t0 = time.monotonic()
@@ -251,8 +255,8 @@ def test_ros2_run_in_the_editable_install_of_the_makefile():
     assert 'AMENT_PREFIX_PATH="$VIRTUAL_ENV' in activate
     env = dict(os.environ, AMENT_PREFIX_PATH=str(venv))
     env.pop("PYTHONPATH", None)
-    with L.lease_domain() as lease:
-        env.update(L.child_env(lease.domain_id), AMENT_PREFIX_PATH=str(venv))
+    with launch.lease_domain() as lease:
+        env.update(launch.child_env(lease.domain_id), AMENT_PREFIX_PATH=str(venv))
         path = _ros2_run_path("pid_node", env)
         r = subprocess.run([str(path), "--ros-args", "-p", "mode:=bogus"], env=env,
                            capture_output=True, text=True, timeout=TOL["start_s"])

@@ -15,9 +15,7 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from flexmpc_ros.recording import cdr
-from flexmpc_ros.recording import messages as M
-from flexmpc_ros.recording import topics as T
+from flexmpc_ros.recording import cdr, messages, topics
 from flexmpc_ros.recording.bag import RUN_METADATA_NAME, BagWriter
 from flexmpc_ros.recording.msgdefs import (
     SEPARATOR,
@@ -34,7 +32,7 @@ TOL = {
     "kill_wait_s": 20.0,  # how long to wait for the writer subprocess to report
 }
 
-TYPES = (T.JOINT_STATE, T.DIAGNOSTIC_ARRAY, T.CLOCK_TYPE)
+TYPES = (topics.JOINT_STATE, topics.DIAGNOSTIC_ARRAY, topics.CLOCK_TYPE)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -53,12 +51,12 @@ def test_joint_state_definition_is_rosbag2_concatenation():
         + "\n" + "=" * 80 + "\nMSG: builtin_interfaces/Time\n"
         + _msg_file("builtin_interfaces", "Time")
     )
-    assert message_definition(T.JOINT_STATE) == expected
+    assert message_definition(topics.JOINT_STATE) == expected
     assert SEPARATOR == "=" * 80
 
 
 def test_diagnostic_array_dependencies_sorted_and_each_once():
-    text = message_definition(T.DIAGNOSTIC_ARRAY)
+    text = message_definition(topics.DIAGNOSTIC_ARRAY)
     msg_lines = [ln for ln in text.splitlines() if ln.startswith("MSG: ")]
     # std::set order of the top-level dependencies, each followed by its own (depth first)
     assert msg_lines == [
@@ -87,7 +85,7 @@ def test_definitions_parse_with_mcap_ros2_and_type_hashes():
         assert h.startswith("RIHS01_") and len(h) == len("RIHS01_") + 64
     # the hash is the one rosidl wrote for the type itself (not a dependency's)
     js = json.loads((find_share_dir("sensor_msgs") / "msg" / "JointState.json").read_text())
-    own = [e for e in js["type_hashes"] if e["type_name"] == T.JOINT_STATE]
+    own = [e for e in js["type_hashes"] if e["type_name"] == topics.JOINT_STATE]
     assert type_hash("sensor_msgs/JointState") == own[0]["hash_string"]
 
 
@@ -196,25 +194,29 @@ def _rclpy_clock(d: dict):
 
 
 CASES = [
-    (T.JOINT_STATE, M.joint_state(0, ()), _rclpy_joint_state),
-    (T.JOINT_STATE, M.joint_state(1_234_567_891, T.MEASUREMENT_NAMES, [0.5, -1.25e-4, -2.5e-5]),
+    (topics.JOINT_STATE, messages.joint_state(0, ()), _rclpy_joint_state),
+    (topics.JOINT_STATE,
+     messages.joint_state(1_234_567_891, topics.MEASUREMENT_NAMES, [0.5, -1.25e-4, -2.5e-5]),
      _rclpy_joint_state),
-    (T.JOINT_STATE,
-     M.joint_state(3_000_000_001, T.PLANT_STATE_NAMES, np.linspace(-1, 1, len(T.PLANT_STATE_NAMES)),
-                   np.linspace(2, 3, len(T.PLANT_STATE_NAMES)),
-                   [4.5] + [0.0] * (len(T.PLANT_STATE_NAMES) - 1), frame_id="crank_link"),
+    (topics.JOINT_STATE,
+     messages.joint_state(3_000_000_001, topics.PLANT_STATE_NAMES,
+                          np.linspace(-1, 1, len(topics.PLANT_STATE_NAMES)),
+                          np.linspace(2, 3, len(topics.PLANT_STATE_NAMES)),
+                          [4.5] + [0.0] * (len(topics.PLANT_STATE_NAMES) - 1),
+                          frame_id="crank_link"),
      _rclpy_joint_state),
-    (T.JOINT_STATE, M.joint_state(7, T.COMMAND_NAMES, [float("nan")], effort=[-5.0]),
+    (topics.JOINT_STATE, messages.joint_state(7, topics.COMMAND_NAMES, [float("nan")],
+                                              effort=[-5.0]),
      _rclpy_joint_state),
-    (T.DIAGNOSTIC_ARRAY,
-     M.diagnostic_array(42, [
-         {"name": "flexmpc/plant", "level": M.WARN, "message": "late",
+    (topics.DIAGNOSTIC_ARRAY,
+     messages.diagnostic_array(42, [
+         {"name": "flexmpc/plant", "level": messages.WARN, "message": "late",
           "values": {"late_commands": 3, "loop_rate_hz": "999.5"}},
          {"name": "x", "hardware_id": "hw0"},
      ]),
      _rclpy_diagnostics),
-    (T.DIAGNOSTIC_ARRAY, M.diagnostic_array(0, []), _rclpy_diagnostics),
-    (T.CLOCK_TYPE, M.clock(5_000_000_123), _rclpy_clock),
+    (topics.DIAGNOSTIC_ARRAY, messages.diagnostic_array(0, []), _rclpy_diagnostics),
+    (topics.CLOCK_TYPE, messages.clock(5_000_000_123), _rclpy_clock),
 ]
 
 
@@ -238,7 +240,7 @@ def test_cdr_equals_rclpy_serialize_message(ty, msg, to_rclpy, monkeypatch):
     assert not a[pad].any()
     # and rclpy reads our bytes back as the same message
     back = deserialize_message(ours, type(ref_msg))
-    if ty == T.JOINT_STATE:  # NaN != NaN: compare field by field with NaN equality
+    if ty == topics.JOINT_STATE:  # NaN != NaN: compare field by field with NaN equality
         assert list(back.name) == list(ref_msg.name)
         for f in ("position", "velocity", "effort"):
             np.testing.assert_array_equal(np.asarray(getattr(back, f)),
@@ -258,27 +260,27 @@ def test_encode_refuses_types_it_has_no_encoder_for():
 # ---------------------------------------------------------------------------------------------
 def test_time_split_follows_ros_convention():
     # builtin_interfaces/Time.msg: "-1.7 seconds is represented as {sec: -2, nanosec: 3e8}"
-    assert M.time_msg(-1_700_000_000) == {"sec": -2, "nanosec": 300_000_000}
-    assert M.time_msg(1_700_000_000) == {"sec": 1, "nanosec": 700_000_000}
-    assert M.time_to_ns(M.time_msg(-1_700_000_000)) == -1_700_000_000
-    assert M.stamp_ns_from_s(0.0015) == 1_500_000
+    assert messages.time_msg(-1_700_000_000) == {"sec": -2, "nanosec": 300_000_000}
+    assert messages.time_msg(1_700_000_000) == {"sec": 1, "nanosec": 700_000_000}
+    assert messages.time_to_ns(messages.time_msg(-1_700_000_000)) == -1_700_000_000
+    assert messages.stamp_ns_from_s(0.0015) == 1_500_000
 
 
 def test_builders_refuse_bad_input():
     with pytest.raises(ValueError, match="one entry per name"):
-        M.joint_state(0, ("a", "b"), [1.0])
+        messages.joint_state(0, ("a", "b"), [1.0])
     with pytest.raises(ValueError, match="finite"):
-        M.joint_state(float("nan"), ("a",))
+        messages.joint_state(float("nan"), ("a",))
     with pytest.raises(TypeError, match="str"):
-        M.joint_state(0, ("a", 3))
+        messages.joint_state(0, ("a", 3))
     with pytest.raises(ValueError, match="int32"):
-        M.time_msg(2**31 * M.NS_PER_S)
+        messages.time_msg(2**31 * messages.NS_PER_S)
     with pytest.raises(ValueError, match="0..255"):
-        M.diagnostic_array(0, [{"name": "x", "level": 300}])
+        messages.diagnostic_array(0, [{"name": "x", "level": 300}])
     with pytest.raises(ValueError, match="'name'"):
-        M.diagnostic_array(0, [{"level": 0}])
+        messages.diagnostic_array(0, [{"level": 0}])
     with pytest.raises(ValueError, match="finite"):
-        M.stamp_ns_from_s(float("inf"))
+        messages.stamp_ns_from_s(float("inf"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -303,10 +305,11 @@ def test_qos_yaml_is_rosbag2_jazzy_format():
             nsec: 854775807
           avoid_ros_namespace_conventions: false"""
     )
-    assert qos_to_yaml(T.default_qos(T.MEASUREMENT)) == expected
-    assert qos_from_yaml(expected) == [T.default_qos(T.MEASUREMENT)]
-    two = qos_to_yaml([T.TOPIC_QOS[T.REFERENCE], T.TOPIC_QOS[T.CLOCK]])
-    assert qos_from_yaml(two) == [T.TOPIC_QOS[T.REFERENCE], T.TOPIC_QOS[T.CLOCK]]
+    assert qos_to_yaml(topics.default_qos(topics.MEASUREMENT)) == expected
+    assert qos_from_yaml(expected) == [topics.default_qos(topics.MEASUREMENT)]
+    two = qos_to_yaml([topics.TOPIC_QOS[topics.REFERENCE], topics.TOPIC_QOS[topics.CLOCK]])
+    assert qos_from_yaml(two) == [topics.TOPIC_QOS[topics.REFERENCE],
+                                  topics.TOPIC_QOS[topics.CLOCK]]
     assert qos_from_yaml("[]") == [] and qos_to_yaml([]) == "[]"
 
 
@@ -322,19 +325,21 @@ def test_qos_yaml_reads_integer_enums_of_older_bags():
 
 
 def test_qos_presets_follow_design_table():
-    r = T.TOPIC_QOS
-    assert (r[T.REFERENCE]["durability"], r[T.REFERENCE]["depth"]) == ("transient_local", 1)
-    assert (r[T.CLOCK]["reliability"], r[T.CLOCK]["depth"]) == ("best_effort", 1)
-    for t in (T.MEASUREMENT, T.PLANT_STATE, T.STATE_ESTIMATE, T.TORQUE_COMMAND, T.DIAGNOSTICS):
+    r = topics.TOPIC_QOS
+    assert (r[topics.REFERENCE]["durability"], r[topics.REFERENCE]["depth"]) == ("transient_local",
+                                                                                 1)
+    assert (r[topics.CLOCK]["reliability"], r[topics.CLOCK]["depth"]) == ("best_effort", 1)
+    for t in (topics.MEASUREMENT, topics.PLANT_STATE, topics.STATE_ESTIMATE, topics.TORQUE_COMMAND,
+              topics.DIAGNOSTICS):
         assert (r[t]["reliability"], r[t]["durability"], r[t]["history"], r[t]["depth"]) == (
             "reliable", "volatile", "keep_last", 10)
     with pytest.raises(ValueError, match="reliability"):
-        T.qos_profile(reliability="sometimes")
+        topics.qos_profile(reliability="sometimes")
     with pytest.raises(ValueError, match="unknown QoS keys"):
-        T.validate_qos({"depht": 3})
-    d = T.default_qos(T.MEASUREMENT)
+        topics.validate_qos({"depht": 3})
+    d = topics.default_qos(topics.MEASUREMENT)
     d["depth"] = 99  # a copy: the preset is unchanged
-    assert T.TOPIC_QOS[T.MEASUREMENT]["depth"] == 10
+    assert topics.TOPIC_QOS[topics.MEASUREMENT]["depth"] == 10
 
 
 # ---------------------------------------------------------------------------------------------
@@ -345,16 +350,17 @@ def _write_small(path: Path, n: int = 50) -> list[dict]:
     with BagWriter(path, chunk_size=4096, time_base="simulated") as bag:
         bag.add_run_metadata({"controller": "mpc", "fc_hz": 1000.0, "perturb": {"L1": 0.8},
                               "seed": np.int64(3)})
-        for topic, ty in T.TOPIC_TYPES.items():
+        for topic, ty in topics.TOPIC_TYPES.items():
             bag.add_topic(topic, ty)
         for k in range(n):
             ns = 1_000_000 * k
-            m = M.joint_state(ns, T.MEASUREMENT_NAMES, [0.01 * k, 1e-5 * k, 5e-6 * k])
-            bag.write(T.MEASUREMENT, m, log_time_ns=ns + 250_000, publish_time_ns=ns + 100_000)
+            m = messages.joint_state(ns, topics.MEASUREMENT_NAMES, [0.01 * k, 1e-5 * k, 5e-6 * k])
+            bag.write(topics.MEASUREMENT, m, log_time_ns=ns + 250_000, publish_time_ns=ns + 100_000)
             sent.append(m)
-        bag.write(T.DIAGNOSTICS, M.diagnostic_array(5, [{"name": "plant", "values": {"a": 1}}]),
+        bag.write(topics.DIAGNOSTICS, messages.diagnostic_array(5, [{"name": "plant",
+                                                                     "values": {"a": 1}}]),
                   log_time_ns=6)
-        bag.write(T.CLOCK, M.clock(9), log_time_ns=9)
+        bag.write(topics.CLOCK, messages.clock(9), log_time_ns=9)
     return sent
 
 
@@ -374,11 +380,11 @@ def test_file_layout_as_rosbag2_writes_it(tmp_path):
         assert s.data.decode() == message_definition(name)
     chans = {c.topic: c for c in summary.channels.values()}
     # a channel per topic with messages: the registered topics that stayed silent have none
-    assert set(chans) == {T.MEASUREMENT, T.DIAGNOSTICS, T.CLOCK}
+    assert set(chans) == {topics.MEASUREMENT, topics.DIAGNOSTICS, topics.CLOCK}
     for topic, c in chans.items():
         assert c.message_encoding == "cdr"
-        assert c.metadata["offered_qos_profiles"] == qos_to_yaml(T.default_qos(topic))
-        assert c.metadata["topic_type_hash"] == type_hash(T.TOPIC_TYPES[topic])
+        assert c.metadata["offered_qos_profiles"] == qos_to_yaml(topics.default_qos(topic))
+        assert c.metadata["topic_type_hash"] == type_hash(topics.TOPIC_TYPES[topic])
     assert summary.statistics.message_count == 52
     assert all(c > 0 for c in summary.statistics.channel_message_counts.values())
     assert not summary.attachment_indexes
@@ -396,31 +402,31 @@ def test_round_trip_with_official_reader(tmp_path):
         got = [
             (ch.topic, msg.log_time, msg.publish_time, msg.sequence, dec)
             for _, ch, msg, dec in make_reader(f, decoder_factories=[DecoderFactory()])
-            .iter_decoded_messages(topics=[T.MEASUREMENT])
+            .iter_decoded_messages(topics=[topics.MEASUREMENT])
         ]
     assert len(got) == len(sent)
     for (topic, log_t, pub_t, _seq, dec), m in zip(got, sent, strict=True):
-        assert topic == T.MEASUREMENT
-        stamp = M.time_to_ns(m["header"]["stamp"])
+        assert topic == topics.MEASUREMENT
+        stamp = messages.time_to_ns(m["header"]["stamp"])
         assert (log_t, pub_t) == (stamp + 250_000, stamp + 100_000)
-        assert M.time_to_ns(dec.header.stamp) == stamp
+        assert messages.time_to_ns(dec.header.stamp) == stamp
         assert list(dec.name) == m["name"]
         np.testing.assert_array_equal(np.asarray(dec.position), m["position"])
         assert list(dec.velocity) == [] and list(dec.effort) == []
     assert [g[3] for g in got] == list(range(1, len(sent) + 1))  # per-channel sequence
     run = read_run(p)
-    js = run.joint(T.MEASUREMENT)
+    js = run.joint(topics.MEASUREMENT)
     assert not run.truncated and run.decode_errors == 0
     np.testing.assert_array_equal(js.position, np.array([m["position"] for m in sent]))
     assert np.all(np.isnan(js.velocity)) and js.velocity.shape == (len(sent), 3)
     assert run.metadata["perturb"] == {"L1": 0.8}
     assert run.diagnostics[0].statuses[0]["values"] == {"a": "1"}
     assert run.clock_ns.tolist() == [9]
-    assert len(run.joint(T.PLANT_STATE)) == 0  # registered, no messages: empty series
-    assert T.PLANT_STATE not in run.topics
+    assert len(run.joint(topics.PLANT_STATE)) == 0  # registered, no messages: empty series
+    assert topics.PLANT_STATE not in run.topics
     assert run.time_base == "simulated"
     with BagWriter(tmp_path / "c.mcap") as bag:  # publish_time defaults to log_time
-        bag.write(T.MEASUREMENT, sent[3], log_time_ns=7)
+        bag.write(topics.MEASUREMENT, sent[3], log_time_ns=7)
     (m,) = iter_raw_messages(tmp_path / "c.mcap")
     assert (m.log_time_ns, m.publish_time_ns) == (7, 7)
     assert read_run(tmp_path / "c.mcap").time_base is None
@@ -433,20 +439,20 @@ def test_raw_cdr_from_rclpy_round_trip(tmp_path):
     p = tmp_path / "raw.mcap"
     msgs = []
     with BagWriter(p) as bag:
-        bag.add_topic(T.PLANT_STATE, T.JOINT_STATE)
+        bag.add_topic(topics.PLANT_STATE, topics.JOINT_STATE)
         for k in range(20):
             m = JointState()
             m.header.stamp.sec, m.header.stamp.nanosec = k, 500
-            m.name = list(T.PLANT_STATE_NAMES)
-            m.position = [float(k + i) for i in range(len(T.PLANT_STATE_NAMES))]
-            m.velocity = [float(-i) for i in range(len(T.PLANT_STATE_NAMES))]
-            m.effort = [1.5 * k] + [0.0] * (len(T.PLANT_STATE_NAMES) - 1)
-            bag.write_raw(T.PLANT_STATE, serialize_message(m), k * 10**9 + 900,
+            m.name = list(topics.PLANT_STATE_NAMES)
+            m.position = [float(k + i) for i in range(len(topics.PLANT_STATE_NAMES))]
+            m.velocity = [float(-i) for i in range(len(topics.PLANT_STATE_NAMES))]
+            m.effort = [1.5 * k] + [0.0] * (len(topics.PLANT_STATE_NAMES) - 1)
+            bag.write_raw(topics.PLANT_STATE, serialize_message(m), k * 10**9 + 900,
                           k * 10**9 + 500)
             msgs.append(m)
     run = read_run(p)
-    ps = run.joint(T.PLANT_STATE)
-    assert ps.names == T.PLANT_STATE_NAMES
+    ps = run.joint(topics.PLANT_STATE)
+    assert ps.names == topics.PLANT_STATE_NAMES
     np.testing.assert_array_equal(ps.position, np.array([list(m.position) for m in msgs]))
     np.testing.assert_array_equal(ps.velocity, np.array([list(m.velocity) for m in msgs]))
     np.testing.assert_array_equal(ps.column("q", "effort"), [1.5 * k for k in range(20)])
@@ -456,39 +462,39 @@ def test_raw_cdr_from_rclpy_round_trip(tmp_path):
 
 def test_iter_raw_messages_complete_and_truncated(tmp_path):
     p = tmp_path / "rawit.mcap"
-    payloads = [cdr.encode(T.CLOCK_TYPE, M.clock(k)) for k in range(30)]
+    payloads = [cdr.encode(topics.CLOCK_TYPE, messages.clock(k)) for k in range(30)]
     bag = BagWriter(p)
     for k, data in enumerate(payloads[:20]):
-        bag.write_raw(T.CLOCK, data, 100 + k, k)
-        bag.write(T.REFERENCE, M.joint_state(k, T.COMMAND_NAMES, [0.5]), 100 + k)
+        bag.write_raw(topics.CLOCK, data, 100 + k, k)
+        bag.write(topics.REFERENCE, messages.joint_state(k, topics.COMMAND_NAMES, [0.5]), 100 + k)
     bag.flush()
     flushed = p.stat().st_size
     for k, data in enumerate(payloads[20:], start=20):
-        bag.write_raw(T.CLOCK, data, 100 + k, k)
+        bag.write_raw(topics.CLOCK, data, 100 + k, k)
     bag.close()
-    got = list(iter_raw_messages(p, topics=[T.CLOCK]))
+    got = list(iter_raw_messages(p, topics=[topics.CLOCK]))
     assert [g.data for g in got] == payloads
     assert [(g.log_time_ns, g.publish_time_ns) for g in got] == [(100 + k, k) for k in range(30)]
-    assert got[0].type_name == T.CLOCK_TYPE
-    assert qos_from_yaml(got[0].offered_qos_profiles) == [T.TOPIC_QOS[T.CLOCK]]
+    assert got[0].type_name == topics.CLOCK_TYPE
+    assert qos_from_yaml(got[0].offered_qos_profiles) == [topics.TOPIC_QOS[topics.CLOCK]]
     cut = tmp_path / "rawcut.mcap"
     cut.write_bytes(p.read_bytes()[: flushed + 30])
     got = list(iter_raw_messages(cut))
-    assert [g.data for g in got if g.topic == T.CLOCK] == payloads[:20]
-    assert sum(g.topic == T.REFERENCE for g in got) == 20
+    assert [g.data for g in got if g.topic == topics.CLOCK] == payloads[:20]
+    assert sum(g.topic == topics.REFERENCE for g in got) == 20
 
 
 def test_writer_refuses_bad_calls(tmp_path):
     bag = BagWriter(tmp_path / "c.mcap")
     bag.add_topic("/x", "sensor_msgs/JointState")
     with pytest.raises(ValueError, match="already registered"):
-        bag.add_topic("/x", T.CLOCK_TYPE)
+        bag.add_topic("/x", topics.CLOCK_TYPE)
     with pytest.raises(ValueError, match="not registered"):
         bag.write_raw("/unknown", b"\x00\x01\x00\x00", 0)
     with pytest.raises(ValueError, match="uint64"):
-        bag.write(T.CLOCK, M.clock(0), log_time_ns=-1)
+        bag.write(topics.CLOCK, messages.clock(0), log_time_ns=-1)
     with pytest.raises(TypeError, match="nanoseconds"):
-        bag.write(T.CLOCK, M.clock(0), log_time_ns=1.5)
+        bag.write(topics.CLOCK, messages.clock(0), log_time_ns=1.5)
     with pytest.raises(ValueError, match="encapsulation"):
         bag.write_raw("/x", b"\x01", 0)
     with pytest.raises(ValueError, match="publish_time_ns .* is after log_time_ns"):
@@ -496,13 +502,13 @@ def test_writer_refuses_bad_calls(tmp_path):
     with pytest.raises(FileNotFoundError):
         bag.add_topic("/y", "sensor_msgs/msg/NoSuchType")
     with pytest.raises(ValueError, match="starting with '/'"):
-        bag.add_topic("x", T.CLOCK_TYPE)
+        bag.add_topic("x", topics.CLOCK_TYPE)
     with pytest.raises(TypeError, match="str to str"):
         bag.add_metadata("m", {"a": 1})
     bag.close()
     bag.close()  # idempotent
     with pytest.raises(RuntimeError, match="closed"):
-        bag.write(T.CLOCK, M.clock(0), 0)
+        bag.write(topics.CLOCK, messages.clock(0), 0)
     with pytest.raises(ValueError, match="compression"):
         BagWriter(tmp_path / "d.mcap", compression="gzip")
     with pytest.raises(ValueError, match="chunk_size"):
@@ -528,11 +534,13 @@ def test_truncated_after_flush_is_readable(tmp_path):
     bag = BagWriter(p)  # default chunk size: nothing reaches the disk before a flush
     bag.add_run_metadata({"controller": "pid"})
     for k in range(300):
-        bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0, 0.0]), k)
+        bag.write(topics.MEASUREMENT, messages.joint_state(k, topics.MEASUREMENT_NAMES, [k, 0.0,
+                                                                                         0.0]), k)
     bag.flush()
     flushed = p.stat().st_size
     for k in range(300, 400):
-        bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0, 0.0]), k)
+        bag.write(topics.MEASUREMENT, messages.joint_state(k, topics.MEASUREMENT_NAMES, [k, 0.0,
+                                                                                         0.0]), k)
     bag.close()
     data = p.read_bytes()
     cut = tmp_path / "cut.mcap"
@@ -541,8 +549,9 @@ def test_truncated_after_flush_is_readable(tmp_path):
         cut.write_bytes(data[:n_bytes])
         run = read_run(cut)
         assert run.truncated
-        assert len(run.joint(T.MEASUREMENT)) == expect
-        np.testing.assert_array_equal(run.joint(T.MEASUREMENT).column("crank"), np.arange(expect))
+        assert len(run.joint(topics.MEASUREMENT)) == expect
+        np.testing.assert_array_equal(run.joint(topics.MEASUREMENT).column("crank"),
+                                      np.arange(expect))
         assert run.metadata == {"controller": "pid"}
         # the official summary-based path cannot open it; the linear path reads the prefix
         with open(cut, "rb") as f, pytest.raises(Exception):  # noqa: B017
@@ -563,7 +572,7 @@ def test_flush_interval_keeps_file_readable_while_open(tmp_path):
     p = tmp_path / "open.mcap"
     bag = BagWriter(p, flush_interval_s=1e-9)  # flushes on every message
     for k in range(5):
-        bag.write(T.CLOCK, M.clock(k), k)
+        bag.write(topics.CLOCK, messages.clock(k), k)
     run = read_run(p)
     assert run.truncated and run.clock_ns.tolist() == [0, 1, 2, 3, 4]
     bag.close()
@@ -575,17 +584,19 @@ def test_flush_interval_keeps_file_readable_while_open(tmp_path):
 _KILLED_WRITER = """
 import sys, time
 from flexmpc_ros.recording.bag import BagWriter
-from flexmpc_ros.recording import messages as M, topics as T
+from flexmpc_ros.recording import messages, topics
 bag = BagWriter(sys.argv[1])
 bag.add_run_metadata({"controller": "mpc"})
 k = 0
 for k in range(2000):
-    bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0, 0.0]), k)
+    bag.write(topics.MEASUREMENT, messages.joint_state(k, topics.MEASUREMENT_NAMES, [k, 0.0, 0.0]),
+              k)
 bag.flush()
 print("flushed", flush=True)
 while True:  # keeps writing (unflushed) until killed
     k += 1
-    bag.write(T.MEASUREMENT, M.joint_state(k, T.MEASUREMENT_NAMES, [k, 0.0, 0.0]), k)
+    bag.write(topics.MEASUREMENT, messages.joint_state(k, topics.MEASUREMENT_NAMES, [k, 0.0, 0.0]),
+              k)
     if k % 1000 == 0:
         time.sleep(0.001)
 """
@@ -608,7 +619,7 @@ def test_sigkill_after_flush_keeps_flushed_messages(tmp_path):
             proc.kill()
             proc.wait()
     run = read_run(p)
-    q = run.joint(T.MEASUREMENT).column("crank")
+    q = run.joint(topics.MEASUREMENT).column("crank")
     assert run.truncated
     assert q.size >= 2000
     np.testing.assert_array_equal(q, np.arange(q.size))  # a gap-free prefix
@@ -693,13 +704,13 @@ def test_rosbags_reads_what_mcap_reads(tmp_path):
                     for c, t, raw in reader.messages()]
         assert len(ours) == len(theirs) > 0
         assert sorted((t, lt) for t, lt, _ in ours) == sorted((t, lt) for t, lt, _ in theirs)
-        by_key = {(t, lt, M.time_to_ns(d.header.stamp)): d for t, lt, d in theirs
-                  if t == T.MEASUREMENT}
+        by_key = {(t, lt, messages.time_to_ns(d.header.stamp)): d for t, lt, d in theirs
+                  if t == topics.MEASUREMENT}
         checked = 0
         for topic, lt, msg in ours:
-            if topic != T.MEASUREMENT:
+            if topic != topics.MEASUREMENT:
                 continue
-            ref = by_key[(topic, lt, M.time_to_ns(msg.header.stamp))]
+            ref = by_key[(topic, lt, messages.time_to_ns(msg.header.stamp))]
             assert list(msg.name) == list(ref.name)
             np.testing.assert_array_equal(msg.position, np.asarray(ref.position))
             checked += 1

@@ -9,8 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from flexmpc_ros.analysis import report as R
-from flexmpc_ros.analysis import studies as S
+from flexmpc_ros.analysis import report, studies
 from flexmpc_ros.cli import main
 from flexmpc_ros.commands.reproduce import ProgressBar, run_jobs
 from flexmpc_ros.params import PlantParams
@@ -64,7 +63,7 @@ def test_quick_report_files(quick_report):
     rc, out, _, _ = quick_report
     assert rc == 0
     md = (out / "report.md").read_text()
-    for key in R.STUDY_KEYS:
+    for key in report.STUDY_KEYS:
         assert key in json.loads((out / "report.json").read_text())["studies"]
     for title in ("Model accuracy", "State observer", "Nominal MPC", "Robustness", "Tuning",
                   "PID vs MPC", "Targets"):
@@ -92,7 +91,7 @@ def test_quick_report_json_contract(quick_report):
     n_numbers = 0
     for path, v in _walk(doc):
         if v is None:
-            assert R.null_is_documented(path), f"undocumented null at {path}"
+            assert report.null_is_documented(path), f"undocumented null at {path}"
         elif isinstance(v, float):
             n_numbers += 1
             assert math.isfinite(v), path
@@ -106,10 +105,10 @@ def test_quick_report_json_contract(quick_report):
     assert set(rb["cases"]) == set(ROBUST_CASES)
     assert rb["all_stable"] == all(c["metrics"]["stable"] for c in rb["cases"].values())
     obs = doc["studies"]["observer"]["signals"]
-    assert set(obs) == set(S.OBSERVER_SIGNALS)
+    assert set(obs) == set(studies.OBSERVER_SIGNALS)
     tun = doc["studies"]["tuning"]
-    assert set(tun["hc"]) == {str(h) for h in S.HC_VALUES}
-    assert {r["scenario"]["hp"] for r in tun["hp"].values()} == set(S.HP_VALUES)
+    assert set(tun["hc"]) == {str(h) for h in studies.HC_VALUES}
+    assert {r["scenario"]["hp"] for r in tun["hp"].values()} == set(studies.HP_VALUES)
     assert tun["fc"]["100"]["scenario"]["dt_s"] == pytest.approx(0.01, abs=TOL["exact"])
     assert {t["id"] for t in doc["targets"]} >= {"robust_stable", "pid_settle_5x",
                                                  "table2_1kHz", "table2_100Hz"}
@@ -153,7 +152,7 @@ def test_table2_printed_and_progress(quick_report):
         assert f"| {label} |" in table and f"| {label} (paper) |" in table
     assert table in (out / "report.md").read_text()
     assert table in stdout  # the command prints Table 2
-    n = doc["n_tasks"] + len(R.STUDY_KEYS)
+    n = doc["n_tasks"] + len(report.STUDY_KEYS)
     assert f"{n}/{n}" in stderr and "[" + "#" * 30 + "]" in stderr  # the progress bar
 
 
@@ -207,26 +206,26 @@ def test_progress_bar_lines():
 
 def test_settle_time_closed_form():
     t = np.arange(6) * 0.1
-    assert S.settle_time_s(t, [5, 3, 0.5, 0.2, 0.1, 0.0], 1.0) == pytest.approx(0.2)
-    assert S.settle_time_s(t, [0.5, 0.5, 2, 0.5, 0.5, 0.5], 1.0) == pytest.approx(0.3)
-    assert S.settle_time_s(t, np.zeros(6), 1.0) == 0.0
-    assert S.settle_time_s(t, [0, 0, 0, 0, 0, 2], 1.0) is None
-    assert S.settle_time_s(t, [0, np.nan, 0, 0, 0, 0], 1.0) == pytest.approx(0.2)
+    assert studies.settle_time_s(t, [5, 3, 0.5, 0.2, 0.1, 0.0], 1.0) == pytest.approx(0.2)
+    assert studies.settle_time_s(t, [0.5, 0.5, 2, 0.5, 0.5, 0.5], 1.0) == pytest.approx(0.3)
+    assert studies.settle_time_s(t, np.zeros(6), 1.0) == 0.0
+    assert studies.settle_time_s(t, [0, 0, 0, 0, 0, 2], 1.0) is None
+    assert studies.settle_time_s(t, [0, np.nan, 0, 0, 0, 0], 1.0) == pytest.approx(0.2)
 
 
 def test_settle_ratio_and_null_rules():
-    assert R.settle_ratio(300.0, 150.0) == 2.0
-    assert R.settle_ratio(None, 150.0) is None and R.settle_ratio(10.0, None) is None
-    assert R.settle_ratio(0.0, 0.0) == 1.0 and R.settle_ratio(5.0, 0.0) is None
-    assert R.null_is_documented(("runs", "pid", "metrics", "settle_0p02mm_ms"))
-    assert R.null_is_documented(("runs", "mpc_1khz", "scenario", "mpc", "q_max_rad"))
-    assert not R.null_is_documented(("runs", "pid", "metrics", "stable"))
-    assert not R.null_is_documented(())
+    assert report.settle_ratio(300.0, 150.0) == 2.0
+    assert report.settle_ratio(None, 150.0) is None and report.settle_ratio(10.0, None) is None
+    assert report.settle_ratio(0.0, 0.0) == 1.0 and report.settle_ratio(5.0, 0.0) is None
+    assert report.null_is_documented(("runs", "pid", "metrics", "settle_0p02mm_ms"))
+    assert report.null_is_documented(("runs", "mpc_1khz", "scenario", "mpc", "q_max_rad"))
+    assert not report.null_is_documented(("runs", "pid", "metrics", "stable"))
+    assert not report.null_is_documented(())
 
 
 def test_clean_json_maps_nonfinite_to_null():
-    out = R.clean_json({"a": np.float64("nan"), "b": [np.inf, np.int64(3)], "c": np.bool_(True),
-                        "d": np.array([1.5, -np.inf])})
+    out = report.clean_json({"a": np.float64("nan"), "b": [np.inf, np.int64(3)],
+                             "c": np.bool_(True), "d": np.array([1.5, -np.inf])})
     assert out == {"a": None, "b": [None, 3], "c": True, "d": [1.5, None]}
     json.dumps(out, allow_nan=False)
 
@@ -235,16 +234,16 @@ def test_q_error_pct_and_crossing():
     t = np.arange(101) * 1e-3
     q_nl = 0.1 * t
     q_lin = q_nl * 1.002  # 0.2 % relative error everywhere
-    tk, trav, err = S.q_error_pct(t, q_nl, q_lin)
-    assert tk[0] == pytest.approx(S.Q_ERR_T_MIN_S)
+    tk, trav, err = studies.q_error_pct(t, q_nl, q_lin)
+    assert tk[0] == pytest.approx(studies.Q_ERR_T_MIN_S)
     assert np.allclose(err, 0.2, rtol=1e-9)
-    assert np.allclose(trav, np.rad2deg(q_nl[t >= S.Q_ERR_T_MIN_S]))
-    d = S.impulse_numbers(t, q_nl, q_lin)
+    assert np.allclose(trav, np.rad2deg(q_nl[t >= studies.Q_ERR_T_MIN_S]))
+    d = studies.impulse_numbers(t, q_nl, q_lin)
     assert d["q_err_pct_at_10ms"] == pytest.approx(0.2, rel=1e-9)
     assert d["q_err_pct_max_late"] == pytest.approx(0.2, rel=1e-9)
     assert d["q_err_pct_at_40deg"] is None  # 0.1 rad/s for 0.1 s: 0.57 deg
     q_fast = np.deg2rad(810.0) * t  # 40 deg between 49 and 50 ms
-    d = S.impulse_numbers(t, q_fast, q_fast * (1 + 1e-3 * t / t[-1]))
+    d = studies.impulse_numbers(t, q_fast, q_fast * (1 + 1e-3 * t / t[-1]))
     assert d["q_err_pct_at_40deg"] == pytest.approx(0.1 * 0.05 / 0.1, rel=1e-9)
 
 
@@ -257,20 +256,20 @@ def test_observer_started_at_the_true_state_stays_close():
     from flexmpc_ros.sim.studies import impulse_response
 
     res = impulse_response(PlantParams(), 5.0, 3e-3, 0.05, 0.0)
-    exact = S.observer_study(res.t_s, res.tau_nm, res.x_nonlinear, PlantParams(), x0_scale=1.0,
-                             vibration="u10_chord")
-    flipped = S.observer_study(res.t_s, res.tau_nm, res.x_nonlinear, PlantParams(),
+    exact = studies.observer_study(res.t_s, res.tau_nm, res.x_nonlinear, PlantParams(),
+                                   x0_scale=1.0, vibration="u10_chord")
+    flipped = studies.observer_study(res.t_s, res.tau_nm, res.x_nonlinear, PlantParams(),
                                vibration="u10_chord")
     for name in ("u1", "u12"):
         e = exact["signals"][name]
         assert e["err_pct_initial"] < TOL["observer_exact_start_pct"], name
         assert flipped["signals"][name]["err_pct_initial"] > 10 * e["err_pct_initial"], name
     with pytest.raises(ValueError, match="t0_s"):
-        S.observer_study(res.t_s, res.tau_nm, res.x_nonlinear, PlantParams(), t0_s=1.0)
+        studies.observer_study(res.t_s, res.tau_nm, res.x_nonlinear, PlantParams(), t0_s=1.0)
 
 
 def test_plan_has_every_case_once():
-    tasks = S.plan(quick=True)
+    tasks = studies.plan(quick=True)
     keys = [t.key for t in tasks]
     assert len(keys) == len(set(keys))
     assert {"impulse_5nm", "impulse_small", "mpc_1khz", "mpc_100hz", "pid"} <= set(keys)
@@ -278,8 +277,8 @@ def test_plan_has_every_case_once():
     costs = [t.cost for t in tasks]
     assert costs == sorted(costs, reverse=True)
     for t in tasks:
-        if t.fn is S.run_closed_loop:
-            assert t.kwargs["scenario"].duration_s == S.DURATION_S["quick"]
+        if t.fn is studies.run_closed_loop:
+            assert t.kwargs["scenario"].duration_s == studies.DURATION_S["quick"]
 
 
 def test_json_mode_prints_only_the_document(tmp_path, monkeypatch, capsys):
@@ -289,11 +288,12 @@ def test_json_mode_prints_only_the_document(tmp_path, monkeypatch, capsys):
     only counted, not drawn (drawing is checked on the full quick report above), to keep it
     cheap.
     """
-    monkeypatch.setitem(S.DURATION_S, "quick", 0.3)
-    monkeypatch.setitem(S.IMPULSE_DURATION_S, "quick", 0.3)
+    monkeypatch.setitem(studies.DURATION_S, "quick", 0.3)
+    monkeypatch.setitem(studies.IMPULSE_DURATION_S, "quick", 0.3)
     drawn = []
-    monkeypatch.setattr(R, "plot_series", lambda panels, path, **kw: drawn.append(path))
-    monkeypatch.setattr(R, "plot_runs", lambda series, path, **kw: drawn.append(path))
+    monkeypatch.setattr(report.figures, "plot_series",
+                        lambda panels, path, **kw: drawn.append(path))
+    monkeypatch.setattr(report.figures, "plot_runs", lambda series, path, **kw: drawn.append(path))
     rc = main(["reproduce", "--quick", "--out", str(tmp_path), "--jobs", "1", "--json"])
     assert rc == 0
     cap = capsys.readouterr()
@@ -304,4 +304,4 @@ def test_json_mode_prints_only_the_document(tmp_path, monkeypatch, capsys):
     assert sorted(p.name for p in drawn) == sorted(
         f for st in doc["studies"].values() for f in st["figures"])
     for path, v in _walk(doc):
-        assert v is not None or R.null_is_documented(path), path
+        assert v is not None or report.null_is_documented(path), path

@@ -13,7 +13,7 @@ from rclpy.serialization import deserialize_message, serialize_message  # noqa: 
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from flexmpc_ros.recording import topics as T  # noqa: E402
+from flexmpc_ros.recording import topics  # noqa: E402
 from flexmpc_ros.recording.msgdefs import message_definition  # noqa: E402
 from flexmpc_ros.ros.codec import (  # noqa: E402
     CdrError,
@@ -26,9 +26,9 @@ from flexmpc_ros.ros.codec import (  # noqa: E402
 TOL = {"exact": 0.0}  # CDR carries float64 bit for bit
 
 NAME_SETS = [
-    T.MEASUREMENT_NAMES,
-    T.COMMAND_NAMES,
-    T.PLANT_STATE_NAMES,
+    topics.MEASUREMENT_NAMES,
+    topics.COMMAND_NAMES,
+    topics.PLANT_STATE_NAMES,
     ("q", "q_erls", "u1", "d_tau"),
     ("a",),  # odd string lengths exercise the padding
     ("abc", "de", "fghij"),
@@ -81,13 +81,13 @@ def test_decode_reads_rclpy_bytes(names):
 def test_mcap_ros2_decoder_reads_codec_bytes():
     from mcap.records import Schema
 
-    schema = Schema(id=1, name=T.JOINT_STATE, encoding="ros2msg",
-                    data=message_definition(T.JOINT_STATE).encode())
+    schema = Schema(id=1, name=topics.JOINT_STATE, encoding="ros2msg",
+                    data=message_definition(topics.JOINT_STATE).encode())
     decoder = DecoderFactory().decoder_for("cdr", schema)
-    c = JointStateCodec(T.PLANT_STATE_NAMES)
-    pos, vel, eff = _rng_arrays(len(T.PLANT_STATE_NAMES), 3)
+    c = JointStateCodec(topics.PLANT_STATE_NAMES)
+    pos, vel, eff = _rng_arrays(len(topics.PLANT_STATE_NAMES), 3)
     m = decoder(c.encode(42, pos, vel, eff))
-    assert list(m.name) == list(T.PLANT_STATE_NAMES)
+    assert list(m.name) == list(topics.PLANT_STATE_NAMES)
     np.testing.assert_array_equal(np.asarray(m.effort), eff)
     assert m.header.stamp.nanosec == 42
 
@@ -110,11 +110,11 @@ def test_wrong_sizes_and_names_are_refused():
 
 @pytest.mark.parametrize("cut", [0, 3, 8, 13, 20, 30])
 def test_truncated_or_garbage_bytes_raise_cdr_error(cut):
-    data = JointStateCodec(T.MEASUREMENT_NAMES).encode(5, [1.0, 2.0, 3.0])
+    data = JointStateCodec(topics.MEASUREMENT_NAMES).encode(5, [1.0, 2.0, 3.0])
     with pytest.raises(CdrError):
         decode_joint_state(data[:cut] if cut else b"\x00\x00\x00\x00garbage")
     with pytest.raises((CdrError, IndexError)):
-        JointStateCodec(T.MEASUREMENT_NAMES).decode(data[: len(data) - 9])
+        JointStateCodec(topics.MEASUREMENT_NAMES).decode(data[: len(data) - 9])
 
 
 def test_array_count_past_the_end_is_refused():

@@ -16,11 +16,11 @@ rclpy = pytest.importorskip("rclpy")
 
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from flexmpc_ros.recording import topics as T  # noqa: E402
+from flexmpc_ros.recording import topics  # noqa: E402
 from flexmpc_ros.recording.reader import read_run  # noqa: E402
-from flexmpc_ros.ros import launcher as L  # noqa: E402
+from flexmpc_ros.ros import launch  # noqa: E402
 from flexmpc_ros.ros.codec import JointStateCodec, decode_joint_state  # noqa: E402
-from flexmpc_ros.ros.common import qos  # noqa: E402
+from flexmpc_ros.ros.qos import qos  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
@@ -36,10 +36,10 @@ class TestGraph:
     """A leased domain, node processes and an rclpy node of the test on it."""
 
     def __init__(self):
-        self.lease = L.lease_domain()
-        self.env = L.child_env(self.lease.domain_id)
+        self.lease = launch.lease_domain()
+        self.env = launch.child_env(self.lease.domain_id)
         self.procs: list[subprocess.Popen] = []
-        with L._discovery_env("localhost"):
+        with launch.discovery_env("localhost"):
             self.ctx = rclpy.Context()
             rclpy.init(context=self.ctx, domain_id=self.lease.domain_id,
                        signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
@@ -120,7 +120,7 @@ def graph():
 # ---------------------------------------------------------------------- recorder
 def _publish_measurements(graph, rec_proc, n: int, period_s=0.001):
     """Publish n measurements at 1 kHz once the recorder is matched; returns the publish times."""
-    pub = graph.node.create_publisher(JointState, T.MEASUREMENT, qos(T.MEASUREMENT))
+    pub = graph.node.create_publisher(JointState, topics.MEASUREMENT, qos(topics.MEASUREMENT))
     from diagnostic_msgs.msg import DiagnosticArray
 
     ready = {"ok": False}
@@ -128,13 +128,13 @@ def _publish_measurements(graph, rec_proc, n: int, period_s=0.001):
     def on_diag(msg):
         for st in msg.status:
             vals = {kv.key: kv.value for kv in st.values}
-            if st.name == "recorder" and vals.get(f"matched sub {T.MEASUREMENT}") == "1":
+            if st.name == "recorder" and vals.get(f"matched sub {topics.MEASUREMENT}") == "1":
                 ready["ok"] = True
 
-    graph.node.create_subscription(DiagnosticArray, T.DIAGNOSTICS, on_diag, 100)
+    graph.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diag, 100)
     assert graph.spin_until(lambda: ready["ok"] or rec_proc.poll() is not None)
     assert rec_proc.poll() is None, rec_proc.stderr.read().decode()
-    c = JointStateCodec(T.MEASUREMENT_NAMES)
+    c = JointStateCodec(topics.MEASUREMENT_NAMES)
     t0 = time.perf_counter()
     sent = []
     for k in range(n):
@@ -155,7 +155,7 @@ def test_recorder_stop_signal_gives_a_complete_file(graph, tmp_path, sig):
     assert graph.stop(rec, sig) == 0, rec.stderr.read().decode()
     run = read_run(bag)
     assert not run.truncated
-    m = run.joint(T.MEASUREMENT)
+    m = run.joint(topics.MEASUREMENT)
     np.testing.assert_array_equal(m.position[:, 0], np.arange(n))      # nothing lost
     # rosbag2's times on the wall clock: publish_time = the DDS send time (after the start of
     # the publishing, not the stamps k ms), log_time = the receipt, not before the send
@@ -163,7 +163,7 @@ def test_recorder_stop_signal_gives_a_complete_file(graph, tmp_path, sig):
     assert np.all(m.publish_time_ns >= t_sent_ns) and np.all(m.publish_time_ns <= m.log_time_ns)
     assert np.all(np.diff(m.publish_time_ns) > 0)                        # one send after another
     assert run.metadata == {"mode": "test"}
-    assert T.MEASUREMENT in run.topics                                   # no empty channels
+    assert topics.MEASUREMENT in run.topics                                   # no empty channels
     assert all(info.count > 0 for info in run.topics.values())
     last = [s for s in run.diagnostics if any(st["name"] == "recorder" for st in s.statuses)]
     assert last and last[-1].statuses[0]["values"]["messages_lost"] == "0"
@@ -177,7 +177,7 @@ def test_recorder_sigkill_loses_at_most_the_last_flush(graph, tmp_path):
     graph.stop(rec, signal.SIGKILL)
     run = read_run(bag)
     assert run.truncated
-    got = run.joint(T.MEASUREMENT).position[:, 0].astype(int)
+    got = run.joint(topics.MEASUREMENT).position[:, 0].astype(int)
     assert got.size > 0
     np.testing.assert_array_equal(got, np.arange(got.size))  # a prefix, in order
     lost_s = sent[-1] - sent[got.size - 1]
@@ -224,27 +224,27 @@ class FakeController:
     """Answers each measurement with a scripted list of raw commands."""
 
     def __init__(self, graph, script, mode="lockstep"):
-        self.codec = JointStateCodec(T.COMMAND_NAMES)
-        self.meas = JointStateCodec(T.MEASUREMENT_NAMES)
-        self.pub = graph.node.create_publisher(JointState, T.TORQUE_COMMAND,
-                                               qos(T.TORQUE_COMMAND))
+        self.codec = JointStateCodec(topics.COMMAND_NAMES)
+        self.meas = JointStateCodec(topics.MEASUREMENT_NAMES)
+        self.pub = graph.node.create_publisher(JointState, topics.TORQUE_COMMAND,
+                                               qos(topics.TORQUE_COMMAND))
         self.script = script
         self.k = 0
         self.applied: list[tuple[int, float, float]] = []
         self.status: dict = {}
-        graph.node.create_subscription(JointState, T.MEASUREMENT, self.on_meas,
-                                       qos(T.MEASUREMENT, mode=mode, control_reader=True),
+        graph.node.create_subscription(JointState, topics.MEASUREMENT, self.on_meas,
+                                       qos(topics.MEASUREMENT, mode=mode, control_reader=True),
                                        raw=True)
-        graph.node.create_subscription(JointState, T.PLANT_STATE, self.on_state,
-                                       qos(T.PLANT_STATE, depth=10000), raw=True)
+        graph.node.create_subscription(JointState, topics.PLANT_STATE, self.on_state,
+                                       qos(topics.PLANT_STATE, depth=10000), raw=True)
         from diagnostic_msgs.msg import DiagnosticArray
 
-        graph.node.create_subscription(DiagnosticArray, T.DIAGNOSTICS, self.on_diag, 100)
+        graph.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self.on_diag, 100)
 
     def start_plant(self, graph) -> None:
-        graph.trigger_plant(lambda: self.status, {f"pub {T.PLANT_STATE}": 1,
-                                                  f"pub {T.MEASUREMENT}": 1,
-                                                  f"sub {T.TORQUE_COMMAND}": 1}, [self.pub])
+        graph.trigger_plant(lambda: self.status, {f"pub {topics.PLANT_STATE}": 1,
+                                                  f"pub {topics.MEASUREMENT}": 1,
+                                                  f"sub {topics.TORQUE_COMMAND}": 1}, [self.pub])
 
     def wait_done(self, graph, n_applied: int) -> None:
         """Take what is still queued: the plant's last status and all applied commands."""
@@ -261,7 +261,7 @@ class FakeController:
     def on_state(self, data):
         """The command the plant applies from this tick (plant_state's last joint)."""
         d = decode_joint_state(data)
-        if d.names[-1] != T.COMMAND_JOINT:
+        if d.names[-1] != topics.COMMAND_JOINT:
             raise AssertionError(f"plant_state ends with {d.names[-1]!r}, not the command")
         if math.isfinite(d.effort[-1]):          # not the final state (no period after it)
             self.applied.append((d.stamp_ns, float(d.effort[-1]), float(d.position[-1])))

@@ -14,10 +14,14 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from flexmpc_ros.analysis.runs import response_series, run_metrics  # noqa: E402
-from flexmpc_ros.recording import topics as T  # noqa: E402
+from flexmpc_ros.analysis.runs import (  # noqa: E402
+    recording_shortfall,
+    response_series,
+    run_metrics,
+)
+from flexmpc_ros.recording import topics  # noqa: E402
 from flexmpc_ros.recording.reader import iter_raw_messages, read_run  # noqa: E402
-from flexmpc_ros.ros import launcher as L  # noqa: E402
+from flexmpc_ros.ros import launch  # noqa: E402
 from flexmpc_ros.sim.closedloop import Scenario, simulate  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -28,8 +32,8 @@ TOL = {
     "replay_command_nm": 1e-9,  # offline replay against the recorded commands
     "replay_estimate": 1e-9,
     # realtime on this shared 2-core machine: loose floors that still catch a broken loop
-    # (flexmpc run's figures for 10 s are in the README, not asserted here; 0.56 was seen in
-    # a 2 s run while the kernel throttled the SCHED_FIFO nodes, 0.95-0.98 on a quiet host)
+    # (flexmpc run's figures are in docs/performance.md, not asserted here; a 2 s run is on
+    # time 0.95-0.98 on a quiet host, about 0.56 while the kernel throttles SCHED_FIFO nodes)
     "realtime_on_time_min": 0.4,
     "realtime_latency_median_max_us": 5000.0,
 }
@@ -48,7 +52,7 @@ def _compare_metrics(got: dict, want: dict) -> None:
 
 def _run(tmp_path_factory, scenario, mode="lockstep", **kw):
     d = tmp_path_factory.mktemp(f"{scenario.controller}_{mode}")
-    res = L.run_graph(scenario, mode=mode, bag=d / "run.mcap", **kw)
+    res = launch.run_graph(scenario, mode=mode, bag=d / "run.mcap", **kw)
     return res, read_run(res.bag)
 
 
@@ -63,15 +67,15 @@ def test_lockstep_mpc_topics_and_counts(lockstep_mpc):
     sc, res, run = lockstep_mpc
     n = sc.n_plant_steps
     counts = {t: info.count for t, info in run.topics.items()}
-    assert counts[T.MEASUREMENT] == n
-    assert counts[T.STATE_ESTIMATE] == n
-    assert counts[T.TORQUE_COMMAND] == n
-    assert T.APPLIED_COMMAND not in counts        # the applied command is in plant_state
-    assert counts[T.PLANT_STATE] == n + 1          # the final state too
-    assert np.isfinite(run.joint(T.APPLIED_COMMAND).effort[:n, 0]).all()
-    assert counts[T.CLOCK] == n
-    assert counts[T.REFERENCE] == 1
-    assert counts[T.DIAGNOSTICS] > 0
+    assert counts[topics.MEASUREMENT] == n
+    assert counts[topics.STATE_ESTIMATE] == n
+    assert counts[topics.TORQUE_COMMAND] == n
+    assert topics.APPLIED_COMMAND not in counts        # the applied command is in plant_state
+    assert counts[topics.PLANT_STATE] == n + 1          # the final state too
+    assert np.isfinite(run.joint(topics.APPLIED_COMMAND).effort[:n, 0]).all()
+    assert counts[topics.CLOCK] == n
+    assert counts[topics.REFERENCE] == 1
+    assert counts[topics.DIAGNOSTICS] > 0
     assert not run.truncated and run.decode_errors == 0
     assert run.metadata["mode"] == "lockstep" and run.metadata["controller"] == "mpc"
     # rosbag2's times, all simulated: sent (publish_time) before received (log_time), and
@@ -84,8 +88,8 @@ def test_lockstep_mpc_topics_and_counts(lockstep_mpc):
     plant_diag = [d for d in run.diagnostics if d.statuses[0]["name"] == "plant"]
     assert plant_diag and all(0 <= d.stamp_ns <= t_end for d in plant_diag)
     # every command answers the measurement with its stamp
-    np.testing.assert_array_equal(np.sort(run.joint(T.TORQUE_COMMAND).stamp_ns),
-                                  np.sort(run.joint(T.MEASUREMENT).stamp_ns))
+    np.testing.assert_array_equal(np.sort(run.joint(topics.TORQUE_COMMAND).stamp_ns),
+                                  np.sort(run.joint(topics.MEASUREMENT).stamp_ns))
     # the plant neither missed nor refused anything
     plant = res.plant_status
     assert int(plant["missed_commands"]) == 0 and int(plant["steps"]) == n
@@ -101,7 +105,7 @@ def test_lockstep_mpc_equals_inprocess(lockstep_mpc):
     np.testing.assert_allclose(s["q_rad"], ref.q_rad, rtol=0, atol=TOL["series"])
     np.testing.assert_allclose(s["u10_m"], ref.u10_erls_m, rtol=0, atol=TOL["series"])
     np.testing.assert_allclose(s["tau_nm"], ref.tau_nm, rtol=0, atol=TOL["series"])
-    cmd = run.joint(T.TORQUE_COMMAND)
+    cmd = run.joint(topics.TORQUE_COMMAND)
     o = np.argsort(cmd.stamp_ns)
     np.testing.assert_allclose(cmd.effort[o, 0], ref.tau_cmd_nm, rtol=0, atol=TOL["series"])
 
@@ -113,8 +117,8 @@ def test_lockstep_pid_and_mpc_100hz_equal_inprocess(tmp_path_factory):
         ref = simulate(sc)
         _compare_metrics(run_metrics(run), ref.metrics)
         counts = {t: info.count for t, info in run.topics.items()}
-        assert counts[T.MEASUREMENT] == sc.n_plant_steps // sc.ticks_per_control
-        assert counts[T.PLANT_STATE] == sc.n_plant_steps + 1
+        assert counts[topics.MEASUREMENT] == sc.n_plant_steps // sc.ticks_per_control
+        assert counts[topics.PLANT_STATE] == sc.n_plant_steps + 1
         s = response_series(run)
         np.testing.assert_allclose(s["q_rad"], ref.q_rad, rtol=0, atol=TOL["series"])
 
@@ -124,17 +128,17 @@ def test_realtime_mpc_keeps_deadlines(tmp_path_factory, realtime_host):
     res, run = _run(tmp_path_factory, sc, mode="realtime", rt_priority=20)  # as flexmpc run
     m = run_metrics(run)
     counts = {t: info.count for t, info in run.topics.items()}
-    assert len(run.joint(T.APPLIED_COMMAND)) == counts[T.PLANT_STATE] == sc.n_plant_steps
-    assert counts[T.MEASUREMENT] == sc.n_plant_steps
+    assert len(run.joint(topics.APPLIED_COMMAND)) == counts[topics.PLANT_STATE] == sc.n_plant_steps
+    assert counts[topics.MEASUREMENT] == sc.n_plant_steps
     assert m["messages_lost"] == 0
     assert m["on_time_fraction"] >= TOL["realtime_on_time_min"], m
     assert m["latency_median_us"] <= TOL["realtime_latency_median_max_us"], m
     assert m["stable"]
     # the stamps are the plant's wall-clock ticks
-    st = run.joint(T.MEASUREMENT).stamp_ns
+    st = run.joint(topics.MEASUREMENT).stamp_ns
     assert abs(st[0] * 1e-9 - time.time()) < 600
     # the plant's own measurement-to-command latency, once per command (applied_command velocity)
-    ap = run.joint(T.APPLIED_COMMAND)
+    ap = run.joint(topics.APPLIED_COMMAND)
     o = np.argsort(ap.stamp_ns)
     age_ticks = np.round(ap.position[o, 0] / 1e-3)
     lat = ap.velocity[o, 0]
@@ -151,17 +155,17 @@ def test_realtime_mpc_keeps_deadlines(tmp_path_factory, realtime_host):
 
 
 def test_offline_replay_reproduces_the_recorded_run(lockstep_mpc, tmp_path):
-    from flexmpc_ros.ros.replay import replay_offline
+    from flexmpc_ros.analysis.replay import replay_offline
 
     _sc, res, run = lockstep_mpc
     out = replay_offline(res.bag, "mpc", tmp_path / "replayed.mcap")
-    assert out["measurements"] == len(run.joint(T.MEASUREMENT))
+    assert out["measurements"] == len(run.joint(topics.MEASUREMENT))
     assert out["compared_commands"] == out["measurements"]
     assert out["max_abs_diff_command_nm"] <= TOL["replay_command_nm"]
     assert out["max_abs_diff_estimate"] <= TOL["replay_estimate"]
     rep = read_run(tmp_path / "replayed.mcap")
     assert rep.topics["/flexmpc/replay/torque_command"].count == out["measurements"]
-    assert rep.topics[T.MEASUREMENT].count == run.topics[T.MEASUREMENT].count
+    assert rep.topics[topics.MEASUREMENT].count == run.topics[topics.MEASUREMENT].count
     assert rep.metadata["replay_through"] == "mpc"
     obs = replay_offline(res.bag, "observer", tmp_path / "obs.mcap")
     assert obs["max_abs_diff_estimate"] <= TOL["replay_estimate"]
@@ -171,18 +175,18 @@ def test_offline_replay_reproduces_the_recorded_run(lockstep_mpc, tmp_path):
 def test_online_replay_is_recorded_again(lockstep_mpc, tmp_path):
     """flexmpc replay publishes the raw messages; a recorder on the same domain gets them all."""
     _sc, res, _run = lockstep_mpc
-    with L.lease_domain() as lease:
-        env = L.child_env(lease.domain_id)
+    with launch.lease_domain() as lease:
+        env = launch.child_env(lease.domain_id)
         bag = tmp_path / "again.mcap"
-        topics = [T.MEASUREMENT, T.TORQUE_COMMAND]
+        replayed = [topics.MEASUREMENT, topics.TORQUE_COMMAND]
         rec = subprocess.Popen(
             [sys.executable, "-m", "flexmpc_ros.ros.recorder_node", "--ros-args",
-             "-p", f"path:={bag}", "-p", f"topics:={','.join(topics)}"],
+             "-p", f"path:={bag}", "-p", f"topics:={','.join(replayed)}"],
             env=env, stderr=subprocess.PIPE, start_new_session=True)
         try:
             cli = subprocess.run(
                 [sys.executable, "-m", "flexmpc_ros.cli", "replay", res.bag, "--rate", "4",
-                 "--topics", *topics, "--wait-for-subscribers", "20", "--delay", "0.5",
+                 "--topics", *replayed, "--wait-for-subscribers", "20", "--delay", "0.5",
                  "--json"],
                 env=env, capture_output=True, text=True, timeout=60)
             assert cli.returncode == 0, cli.stderr
@@ -197,7 +201,7 @@ def test_online_replay_is_recorded_again(lockstep_mpc, tmp_path):
             os.killpg(rec.pid, signal.SIGINT)
             _, err = rec.communicate(timeout=20)
         assert rec.returncode == 0, err.decode()
-    orig = {(m.topic, m.data) for m in iter_raw_messages(res.bag, topics)}
+    orig = {(m.topic, m.data) for m in iter_raw_messages(res.bag, replayed)}
     again = {(m.topic, m.data) for m in iter_raw_messages(bag)}
     assert again == orig
 
@@ -212,7 +216,7 @@ def test_two_runs_at_once_do_not_see_each_other(tmp_path):
 
     def go(i):
         try:
-            out[i] = L.run_graph(sc[i], mode="lockstep", bag=tmp_path / f"run{i}.mcap")
+            out[i] = launch.run_graph(sc[i], mode="lockstep", bag=tmp_path / f"run{i}.mcap")
         except Exception as exc:  # noqa: BLE001 - reported below
             out[i] = exc
 
@@ -222,18 +226,20 @@ def test_two_runs_at_once_do_not_see_each_other(tmp_path):
     for t in threads:
         t.join(timeout=300)
     for i in range(2):
-        assert isinstance(out[i], L.RunResult), out[i]
+        assert isinstance(out[i], launch.RunResult), out[i]
     assert out[0].domain_id != out[1].domain_id
     for i in range(2):
         run = read_run(out[i].bag)
-        n = run.topics[T.MEASUREMENT].count
+        n = run.topics[topics.MEASUREMENT].count
         assert n <= sc[i].n_plant_steps                                  # no foreign messages
-        assert run.topics[T.REFERENCE].count == 1
-        assert run.joint(T.REFERENCE).position[0, 0] == pytest.approx(sc[i].q_ref_rad)
-        if n == sc[i].n_plant_steps:
+        assert run.topics[topics.REFERENCE].count == 1
+        assert run.joint(topics.REFERENCE).position[0, 0] == pytest.approx(sc[i].q_ref_rad)
+        missing = recording_shortfall(run, out[i].plant_status, "lockstep")
+        if n == sc[i].n_plant_steps and not missing:
             _compare_metrics(run_metrics(run), simulate(sc[i]).metrics)
         else:
-            # two graphs at full lockstep speed on 2 cores: the recorder (not in the loop) fell
-            # behind (seen 171 of 300 once); then it must have said so
+            # two graphs at full lockstep speed on 2 cores: the plant's reliable writer can
+            # give up samples the recorder had not acknowledged; never silently
             print(f"\nrun {i}: recorder took {n} of {sc[i].n_plant_steps} measurements")
-            assert run_metrics(run)["messages_lost"] > 0, run_metrics(run)
+            assert run_metrics(run)["messages_lost_reported"] > 0, run_metrics(run)
+            assert missing.get(topics.MEASUREMENT, 0) == sc[i].n_plant_steps - n, missing

@@ -23,14 +23,14 @@ websockets_sync = pytest.importorskip("websockets.sync.client")
 from mcap.records import Schema  # noqa: E402
 from mcap_ros2.decoder import DecoderFactory  # noqa: E402
 
-from flexmpc_ros.recording import topics as T  # noqa: E402
+from flexmpc_ros.recording import topics  # noqa: E402
 from flexmpc_ros.recording.reader import read_run  # noqa: E402
-from flexmpc_ros.ros import launcher as L  # noqa: E402
+from flexmpc_ros.ros import launch  # noqa: E402
 from flexmpc_ros.ros.recorder_node import RecorderConfig  # noqa: E402
 from flexmpc_ros.sim.closedloop import Scenario  # noqa: E402
 
 NAMESPACE = "/live"
-WATCHED = (T.PLANT_STATE, T.DIAGNOSTICS)
+WATCHED = (topics.PLANT_STATE, topics.DIAGNOSTICS)
 CONNECT_S = 60.0  # the recorder (the server) starts first; the client retries until then
 WANT_MESSAGES = 20
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
@@ -115,37 +115,37 @@ def test_foxglove_client_receives_plant_state_and_diagnostics(tmp_path):
     client.start()
     sc = Scenario(controller="mpc", duration_s=1.0)
     t0 = time.monotonic()
-    res = L.run_graph(sc, mode="lockstep", bag=tmp_path / "run.mcap", namespace=NAMESPACE,
+    res = launch.run_graph(sc, mode="lockstep", bag=tmp_path / "run.mcap", namespace=NAMESPACE,
                       foxglove_port=port)
     client.done.wait(5.0)
     print(f"live view run: {time.monotonic() - t0:.1f} s")
     assert client.error is None, repr(client.error)
     assert client.subprotocol in SUBPROTOCOLS
     # every recorded topic is a channel under the graph's name, CDR with a ros2msg schema
-    assert set(client.channels) == {NAMESPACE + t for t in T.TOPIC_TYPES}
+    assert set(client.channels) == {NAMESPACE + t for t in topics.TOPIC_TYPES}
     for ch in client.channels.values():
         assert ch["encoding"] == "cdr" and ch["schemaEncoding"] == "ros2msg"
-    states = client.received[T.PLANT_STATE]
+    states = client.received[topics.PLANT_STATE]
     assert len(states) >= WANT_MESSAGES
     for _log_time, m in states:
-        assert list(m.name[:2]) == ["q", "q_erls"] and m.name[-1] == T.COMMAND_JOINT
+        assert list(m.name[:2]) == ["q", "q_erls"] and m.name[-1] == topics.COMMAND_JOINT
         assert len(m.position) == len(m.name)
     # the live messages are the recorded ones
     run = read_run(res.bag)
-    ps = run.joint(T.PLANT_STATE)
+    ps = run.joint(topics.PLANT_STATE)
     by_stamp = dict(zip(ps.stamp_ns.tolist(), ps.column("q").tolist(), strict=True))
     for _log_time, m in states:
         stamp = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
         assert by_stamp[stamp] == m.position[0]
-    statuses = [s.name for _t, m in client.received[T.DIAGNOSTICS] for s in m.status]
+    statuses = [s.name for _t, m in client.received[topics.DIAGNOSTICS] for s in m.status]
     assert any(name.endswith("/plant") for name in statuses), statuses
 
 
 def test_recorder_refuses_a_bad_live_view_port(tmp_path):
     with pytest.raises(ValueError, match="foxglove_port"):
         RecorderConfig(path="x.mcap", foxglove_port=70000)
-    with pytest.raises(L.LaunchError, match="foxglove_port"):
-        L.run_graph(Scenario(duration_s=0.1), bag=tmp_path / "never.mcap",
+    with pytest.raises(launch.LaunchError, match="foxglove_port"):
+        launch.run_graph(Scenario(duration_s=0.1), bag=tmp_path / "never.mcap",
                      foxglove_port=-1)
 
 
@@ -156,4 +156,4 @@ def test_recorder_reports_a_busy_live_view_port(tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen()
         with pytest.raises(OSError, match="cannot serve the Foxglove live view"):
-            LiveView({T.PLANT_STATE: T.JOINT_STATE}, "127.0.0.1", s.getsockname()[1])
+            LiveView({topics.PLANT_STATE: topics.JOINT_STATE}, "127.0.0.1", s.getsockname()[1])

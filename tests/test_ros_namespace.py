@@ -1,6 +1,6 @@
 """Namespaces: two graphs in one ROS domain under two namespaces at the same time do not cross.
 
-Each is a :func:`~flexmpc_ros.ros.launcher.run_graph` in its own namespace on the same domain
+Each is a :func:`~flexmpc_ros.ros.launch.run_graph` in its own namespace on the same domain
 id (what ``flexmpc run --namespace NS --domain-id N`` does); the runs differ (MPC with a
 0.5 rad step, PID with 0.3 rad) and are lockstep, so a graph that took a message, a clock tick
 or a reference of the other would no longer equal its in-process simulation.
@@ -18,10 +18,14 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from flexmpc_ros.analysis.runs import response_series, run_metrics  # noqa: E402
-from flexmpc_ros.recording import topics as T  # noqa: E402
+from flexmpc_ros.analysis.runs import (  # noqa: E402
+    recording_shortfall,
+    response_series,
+    run_metrics,
+)
+from flexmpc_ros.recording import topics  # noqa: E402
 from flexmpc_ros.recording.reader import read_run  # noqa: E402
-from flexmpc_ros.ros import launcher as L  # noqa: E402
+from flexmpc_ros.ros import launch  # noqa: E402
 from flexmpc_ros.sim.closedloop import Scenario, simulate  # noqa: E402
 
 TOL = 1e-9           # lockstep against the in-process simulation (as tests/test_ros_graph.py)
@@ -33,30 +37,31 @@ RUN_TIMEOUT_S = 240  # both graphs on a shared 2-core machine, with start-up
 @pytest.mark.parametrize("given, want", [("", ""), ("/", ""), ("rig2", "/rig2"),
                                          ("/rig2", "/rig2"), ("/lab/rig_2", "/lab/rig_2")])
 def test_namespace_canonical_form(given, want):
-    assert T.validate_namespace(given) == want
+    assert topics.validate_namespace(given) == want
 
 
 @pytest.mark.parametrize("bad", ["/rig2/", "/2rig", "/rig-2", "//rig", "/rig 2", 7])
 def test_bad_namespace_is_refused_naming_it(bad):
     with pytest.raises(ValueError, match="namespace"):
-        T.validate_namespace(bad)
+        topics.validate_namespace(bad)
 
 
 def test_node_topics_relative_but_clock_and_diagnostics():
-    assert T.node_topic(T.MEASUREMENT) == "flexmpc/measurement"
-    assert T.node_topic(T.CLOCK) == "/clock" and T.node_topic(T.DIAGNOSTICS) == "/diagnostics"
-    assert L.namespace_arguments("") == []
-    assert L.namespace_arguments("rig2") == [
+    assert topics.node_topic(topics.MEASUREMENT) == "flexmpc/measurement"
+    assert topics.node_topic(topics.CLOCK) == "/clock"
+    assert topics.node_topic(topics.DIAGNOSTICS) == "/diagnostics"
+    assert launch.namespace_arguments("") == []
+    assert launch.namespace_arguments("rig2") == [
         "-r", "__ns:=/rig2", "-r", "/diagnostics:=/rig2/diagnostics",
         "-r", "/clock:=/rig2/clock"]
 
 
 def test_namespace_lease_shares_the_domain_but_not_the_namespace():
-    with L.lease_domain() as whole:
+    with launch.lease_domain() as whole:
         d = whole.domain_id
-        with L.lease_domain(d, namespace="/rig1"), L.lease_domain(d, namespace="/rig2"):
-            with pytest.raises(L.LaunchError, match="namespace /rig1 of domain id"):
-                L.lease_domain(d, namespace="/rig1")
+        with launch.lease_domain(d, namespace="/rig1"), launch.lease_domain(d, namespace="/rig2"):
+            with pytest.raises(launch.LaunchError, match="namespace /rig1 of domain id"):
+                launch.lease_domain(d, namespace="/rig1")
 
 
 def test_run_refuses_a_bad_namespace():
@@ -96,7 +101,7 @@ def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
 
     def run(ns: str, sc: Scenario, domain_id: int) -> None:
         try:
-            results[ns] = L.run_graph(
+            results[ns] = launch.run_graph(
                 sc, mode="lockstep", bag=tmp_path / f"{ns.strip('/')}.mcap", namespace=ns,
                 domain_id=domain_id, on_started=_Together(barrier),
                 run_timeout_s=RUN_TIMEOUT_S)
@@ -104,7 +109,7 @@ def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
             results[ns] = exc
             barrier.abort()
 
-    with L.lease_domain() as lease:  # keeps other runs off this domain while both run
+    with launch.lease_domain() as lease:  # keeps other runs off this domain while both run
         threads = [threading.Thread(target=run, args=(ns, sc, lease.domain_id))
                    for ns, sc in RIGS.items()]
         for th in threads:
@@ -115,7 +120,7 @@ def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
 
     for ns, sc in RIGS.items():
         res = results.get(ns)
-        assert isinstance(res, L.RunResult), f"{ns}: {res!r}"
+        assert isinstance(res, launch.RunResult), f"{ns}: {res!r}"
         assert res.domain_id == lease.domain_id
         run = read_run(res.bag)
         assert run.metadata["namespace"] == ns
@@ -126,18 +131,24 @@ def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
         assert int(res.plant_status["steps"]) == n           # the plant ran its whole run
         assert int(res.plant_status["missed_commands"]) == 0
         counts = {t: info.count for t, info in run.topics.items()}
-        assert counts[T.REFERENCE] == 1
-        assert 0 < counts[T.CLOCK] <= n and (np.diff(run.clock_ns) > 0).all()  # its own clock
+        assert counts[topics.REFERENCE] == 1
+        assert 0 < counts[topics.CLOCK] <= n and (np.diff(run.clock_ns) > 0).all()  # its own clock
         assert run.clock_ns[-1] <= DURATION_S * 1e9
-        want = {T.PLANT_STATE: n + 1, T.MEASUREMENT: n, T.TORQUE_COMMAND: n}
+        want = {topics.PLANT_STATE: n + 1, topics.MEASUREMENT: n, topics.TORQUE_COMMAND: n}
         short = {t: (counts[t], k) for t, k in want.items() if counts[t] != k}
-        assert all(got < k for got, k in short.values()), short   # nothing foreign
+        assert all(got < k for got, k in short.values()), (ns, short)   # nothing foreign
         if short:
-            # two graphs at full lockstep speed on 2 cores: a recorder (not in the loop) can
-            # fall behind, as in test_ros_graph.py::test_two_runs_at_once_do_not_see_each_other;
-            # then it must have said so
+            # two graphs at full lockstep speed on 2 cores: the plant's reliable writer can
+            # give up samples the recorder (not in the loop) had not acknowledged; such a loss
+            # must never be silent: the recorder reports it and the recording's shortfall
+            # against the plant's own count shows it
             print(f"\n{ns}: recorded (got, of) {short}")
             assert run_metrics(run)["messages_lost_reported"] > 0, (ns, short)
+            missing = recording_shortfall(run, res.plant_status, "lockstep")
+            assert all(missing.get(t) == k - got for t, (got, k) in short.items()
+                       if t in (topics.PLANT_STATE, topics.MEASUREMENT)), (ns, short, missing)
+        else:
+            assert recording_shortfall(run, res.plant_status, "lockstep") == {}
         names = {s["name"] for d in run.diagnostics for s in d.statuses}
         assert names and all(name.startswith(ns.lstrip("/") + "/") for name in names), names
         # lockstep: equal to its own in-process simulation at every recorded tick, so nothing
@@ -147,7 +158,7 @@ def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
         k = np.round(s["t_ns"] / 1e6).astype(int)  # plant ticks of 1 ms from t = 0
         np.testing.assert_allclose(s["q_rad"], ref.q_rad[k], rtol=0, atol=TOL)
         np.testing.assert_allclose(s["tau_nm"], ref.tau_nm[k], rtol=0, atol=TOL)
-        if T.PLANT_STATE not in short:
+        if topics.PLANT_STATE not in short:
             m = run_metrics(run)
             for key in ("settle_1mm_ms", "overshoot_pct", "peak_u10_mm", "max_abs_torque_nm"):
                 want_v, got_v = ref.metrics[key], m[key]

@@ -14,14 +14,13 @@ from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
 from flexmpc_ros.model.erls import ErlsModel  # noqa: E402
-from flexmpc_ros.recording import content  # noqa: E402
-from flexmpc_ros.recording import topics as T  # noqa: E402
+from flexmpc_ros.recording import content, topics  # noqa: E402
 from flexmpc_ros.ros.codec import JointStateCodec  # noqa: E402
 from flexmpc_ros.sim.closedloop import ControlLoop, Scenario, build_blocks  # noqa: E402
 
 TOL = {"exact": 0.0}
-MEAS = JointStateCodec(T.MEASUREMENT_NAMES)
-CMD = JointStateCodec(T.COMMAND_NAMES)
+MEAS = JointStateCodec(topics.MEASUREMENT_NAMES)
+CMD = JointStateCodec(topics.COMMAND_NAMES)
 
 
 @pytest.fixture
@@ -44,7 +43,7 @@ def _capture(node, attr="pub_cmd"):
 
 def _reference(node, q_ref):
     msg = JointState()
-    msg.name = list(T.COMMAND_NAMES)
+    msg.name = list(topics.COMMAND_NAMES)
     msg.position = [q_ref]
     node.reference._on_msg(msg)
 
@@ -61,9 +60,9 @@ def test_observer_lockstep_waits_for_the_previous_command(ctx):
         node._on_measurement(MEAS.encode(0, ys[0]))             # first: no command needed
         assert len(est) == 1
         node._on_measurement(MEAS.encode(1_000_000, ys[1]))     # needs the command of t0
-        assert len(est) == 1 and node.pending is not None         # waits
+        assert len(est) == 1 and node.observer_step.pending is not None         # waits
         node.take_command(CMD.encode(0, None, None, [us[0]]))     # now it can go
-        assert len(est) == 2 and node.pending is None
+        assert len(est) == 2 and node.observer_step.pending is None
         node.take_command(CMD.encode(1_000_000, None, None, [us[1]]))
         node._on_measurement(MEAS.encode(2_000_000, ys[2]))     # command already there
         assert len(est) == 3
@@ -78,10 +77,11 @@ def test_observer_lockstep_waits_for_the_previous_command(ctx):
         assert est[-1].stamp_ns == 2_000_000
         # old or repeated measurements are dropped; NaN is predict-only, still finite
         node._on_measurement(MEAS.encode(1_000_000, ys[1]))
-        assert node.n_dropped == 1 and len(est) == 3
+        assert node.observer_step.n_dropped == 1 and len(est) == 3
         node.take_command(CMD.encode(2_000_000, None, None, [0.0]))
         node._on_measurement(MEAS.encode(3_000_000, [math.nan, 0.0, 0.0]))
-        assert len(est) == 4 and node.n_invalid == 1 and node.observer.n_predict_only == 1
+        assert len(est) == 4 and node.observer_step.n_invalid == 1
+        assert node.observer.n_predict_only == 1
         assert np.all(np.isfinite(est[-1].position)) and np.all(np.isfinite(est[-1].velocity))
         # wrong names or sizes, undecodable bytes: refused, no step, no estimate
         x_before = node.observer.x_hat.copy()
@@ -89,7 +89,7 @@ def test_observer_lockstep_waits_for_the_previous_command(ctx):
         node._on_measurement(JointStateCodec(("crank",)).encode(4_000_000, [1.0]))
         node._on_measurement(MEAS.encode(4_000_000, []))
         node._on_measurement(b"\x00\x01\x00\x00\x01")
-        assert len(est) == 4 and node.n_refused == 3 and node.n_invalid == 1
+        assert len(est) == 4 and node.n_refused == 3 and node.observer_step.n_invalid == 1
         assert node.observer.n_predict_only == 1
         np.testing.assert_array_equal(node.observer.x_hat, x_before)
         node._on_measurement(MEAS.encode(4_000_000, ys[3]))   # the real one still goes through
@@ -110,10 +110,11 @@ def test_observer_sync_timeout_uses_the_newest_command(ctx):
     try:
         node._on_measurement(MEAS.encode(0, [0.0, 0.0, 0.0]))
         node._on_measurement(MEAS.encode(1_000_000, [0.0, 0.0, 0.0]))
-        assert node.pending is not None
+        assert node.observer_step.pending is not None
         time.sleep(0.02)
         node._on_timer()
-        assert node.pending is None and node.n_sync_miss == 1 and len(est) == 2
+        assert node.observer_step.pending is None and len(est) == 2
+        assert node.observer_step.n_sync_miss == 1
     finally:
         node.destroy_node()
 
@@ -137,12 +138,12 @@ def test_realtime_observer_acquires_the_crank_angle_from_its_first_measurement(c
             dq_at.append(est[-1].velocity[0])
         if acquire:
             assert np.all(np.abs(np.array(q_at) - 0.3) < 1e-3), q_at
-            assert node.acquired_q == 0.3
+            assert node.observer_step.acquired_q_rad == 0.3
             assert np.all(np.abs(dq_at) < 1e-6), dq_at
         else:
             # the first corrections pull q most of the way (0.284 rad measured) with a rate
             assert np.all(np.abs(np.array(q_at) - 0.3) < 0.05), q_at
-            assert node.acquired_q is None and np.max(np.abs(dq_at)) > 1.0, dq_at
+            assert node.observer_step.acquired_q_rad is None and np.max(np.abs(dq_at)) > 1.0, dq_at
     finally:
         node.destroy_node()
 
@@ -162,7 +163,7 @@ def test_mpc_node_answers_like_the_inprocess_loop_and_guards_inputs(ctx):
         msg = content.state_estimate(0, nominal, blocks.observer)
         data = est_codec.encode(0, msg["position"], msg["velocity"])
         node.take_input(data)                      # lockstep, no reference yet: waits
-        assert cmds == [] and node.pending is not None
+        assert cmds == [] and node.controller_step.pending is not None
         _reference(node, 0.5)                     # the reference releases it
         assert len(cmds) == 1 and cmds[0].stamp_ns == 0
         assert cmds[0].effort[0] == loop.u_prev   # bit for bit the in-process command
@@ -170,7 +171,7 @@ def test_mpc_node_answers_like_the_inprocess_loop_and_guards_inputs(ctx):
         bad = JointStateCodec(("q",)).encode(1_000_000, [0.0], [0.0])
         node.take_input(bad)
         assert cmds[-1].effort[0] == 0.0 and cmds[-1].stamp_ns == 1_000_000
-        assert node.n_invalid == 1 and node.n_safe == 1
+        assert node.n_invalid == 1 and node.controller_step.n_safe == 1
         # a non-finite estimate: the MPC's own fallback, finite and within the limit
         pos = np.array(msg["position"])
         pos[0] = math.nan
@@ -204,14 +205,15 @@ def test_realtime_controller_answers_stale_estimates_with_the_safe_command(ctx):
     try:
         now = time.time_ns()
         node.take_input(est_codec.encode(now, msg["position"], msg["velocity"]))
-        assert cmds[-1].effort[0] == 0.0 and node.n_safe == 1  # no reference yet: safe
+        assert cmds[-1].effort[0] == 0.0                     # no reference yet: safe
+        assert node.controller_step.n_safe == 1
         _reference(node, 0.5)
         node.take_input(est_codec.encode(time.time_ns(), msg["position"], msg["velocity"]))
         fresh = cmds[-1].effort[0]
         assert fresh != 0.0
         old = time.time_ns() - 200_000_000  # 200 ms old
         node.take_input(est_codec.encode(old, msg["position"], msg["velocity"]))
-        assert node.n_stale == 1 and cmds[-1].effort[0] == fresh  # "hold"
+        assert node.controller_step.n_stale == 1 and cmds[-1].effort[0] == fresh  # "hold"
         assert cmds[-1].stamp_ns == old
     finally:
         node.destroy_node()
@@ -248,35 +250,36 @@ def test_realtime_mpc_plans_from_the_plants_torque_when_it_is_not_its_last_comma
         for _ in range(2):                                    # the plant follows the commands
             taus.append(estimate(taus[-1]))
         assert np.all(np.abs(np.diff([0.0, *taus])) <= 1.0 + 1e-9) and taus[-1] > 2.0, taus
-        assert node.n_plant_torque_plans == 0
+        assert node.controller_step.n_plant_torque_plans == 0
         t4 = estimate(0.0)                                     # the watchdog's zero at the plant
         assert 0.0 < t4 <= 1.0 + 1e-9, t4                      # from 0, not from taus[-1]
-        assert node.n_plant_torque_plans == 1
+        assert node.controller_step.n_plant_torque_plans == 1
         t5 = estimate(0.5 * t4)            # behind: t4 may still come; within 1 of both
         assert abs(t5 - t4) <= 1.0 + 1e-9 and abs(t5 - 0.5 * t4) <= 1.0 + 1e-9, (t4, t5)
-        assert t5 > t4 - 1e-9 and node.n_plant_torque_plans == 2   # still driving up
+        assert t5 > t4 - 1e-9                                  # still driving up
+        assert node.controller_step.n_plant_torque_plans == 2
         t6 = estimate(math.nan)                                # no torque relayed: as before
-        assert abs(t6 - t5) <= 1.0 + 1e-9 and node.n_plant_torque_plans == 2
+        assert abs(t6 - t5) <= 1.0 + 1e-9 and node.controller_step.n_plant_torque_plans == 2
         for _ in range(2):
             t6 = estimate(t6)
-        assert t6 > 2.0 and node.n_plant_torque_plans == 2, t6
+        assert t6 > 2.0 and node.controller_step.n_plant_torque_plans == 2, t6
         # a stale estimate gets the safe zero; it answers an old stamp, the plant keeps t6
         node.take_input(est_codec.encode(time.time_ns() - 200_000_000, msg["position"],
                                         msg["velocity"], np.zeros(len(names))))
-        assert cmds[-1].effort[0] == 0.0 and node.n_stale == 1
+        assert cmds[-1].effort[0] == 0.0 and node.controller_step.n_stale == 1
         t7 = estimate(t6)
         assert t7 > 1.0 and abs(t7 - t6) <= 1.0 + 1e-9, (t6, t7)        # from t6, not from 0
-        assert node.n_plant_torque_plans == 3
+        assert node.controller_step.n_plant_torque_plans == 3
         t8 = estimate(t6)                                      # t7 late: within 1 of t6 and t7
         assert abs(t8 - t6) <= 1.0 + 1e-9 and abs(t8 - t7) <= 1.0 + 1e-9, (t6, t7, t8)
-        assert node.n_resumes == 0
+        assert node.controller_step.n_resumes == 0
         t8 = estimate(0.0)                     # the watchdog's zero again: room below 5 N m
         assert 0.0 < t8 <= 1.0 + 1e-9, t8
         # after a gap in the estimates our last command is too old to be applied: only the
         # plant's torque bounds the move (t8 + 1.5 reported: up to t8 + 2.5, not t8 + 1)
         time.sleep(0.12)
         t9 = estimate(t8 + 1.5)
-        assert node.n_resumes == 1
+        assert node.controller_step.n_resumes == 1
         assert t9 > t8 + 1.0 + 1e-6 and abs(t9 - (t8 + 1.5)) <= 1.0 + 1e-9, (t8, t9)
     finally:
         node.destroy_node()

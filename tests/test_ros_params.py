@@ -18,11 +18,12 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy  # noqa: E402
 
 from flexmpc_ros.control.pid import PidConfig  # noqa: E402
-from flexmpc_ros.recording import topics as T  # noqa: E402
-from flexmpc_ros.ros import launcher as L  # noqa: E402
+from flexmpc_ros.recording import topics  # noqa: E402
+from flexmpc_ros.recording.content import state_from_estimate  # noqa: E402
+from flexmpc_ros.ros import launch  # noqa: E402
 from flexmpc_ros.ros.codec import JointStateCodec  # noqa: E402
-from flexmpc_ros.ros.common import qos, qos_from_dict, qos_to_dict, state_from_estimate  # noqa: E402
 from flexmpc_ros.ros.params import ConfigParameters, Perturbations, perturbations_of  # noqa: E402
+from flexmpc_ros.ros.qos import qos, qos_from_dict, qos_to_dict  # noqa: E402
 from flexmpc_ros.sim.closedloop import Scenario  # noqa: E402
 
 TOL = {"exact": 0.0}
@@ -167,7 +168,7 @@ def test_plant_sensor_fault_is_set_at_run_time_and_refused_when_unknown(ctx):
         sent = []
         node.pub_meas.publish = sent.append
         node._publish_measurement(1_000, 0)
-        y = JointStateCodec(T.MEASUREMENT_NAMES).decode(sent[-1]).position
+        y = JointStateCodec(topics.MEASUREMENT_NAMES).decode(sent[-1]).position
         assert np.isfinite(y[0]) and np.isnan(y[1]) and node.n_sensor_fault == 1
         level, message, _values = node._status()
         assert level == 1 and "emulated sensor fault nan_u10" in message
@@ -192,7 +193,7 @@ def test_pid_node_gains_change_at_run_time(ctx):
 def test_params_file_values_round_trip_through_rcl(tmp_path):
     values = {"a": 1e-05, "b": math.inf, "c": -math.inf, "d": '{"k": [1, 2], "s": "x\'y"}',
               "e": 5.0, "f": 3, "g": True, "h": "5", "i": ""}
-    f = L.write_params_file(tmp_path / "p.yaml", {"probe": values})
+    f = launch.write_params_file(tmp_path / "p.yaml", {"probe": values})
     c = rclpy.Context()
     rclpy.init(context=c, args=["--ros-args", "--params-file", str(f)], domain_id=231,
                signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
@@ -210,15 +211,15 @@ def test_params_file_values_round_trip_through_rcl(tmp_path):
 
 
 def test_qos_of_every_topic():
-    for topic, d in T.TOPIC_QOS.items():
+    for topic, d in topics.TOPIC_QOS.items():
         p = qos(topic)
         assert p.depth == d["depth"]
         assert qos_to_dict(p)["reliability"] == d["reliability"]
         assert qos_to_dict(p)["durability"] == d["durability"]
-    assert qos(T.REFERENCE).durability == DurabilityPolicy.TRANSIENT_LOCAL
-    assert qos(T.CLOCK).reliability == ReliabilityPolicy.BEST_EFFORT
-    assert qos(T.MEASUREMENT, depth=500).depth == 500
-    assert qos(T.MEASUREMENT).history == HistoryPolicy.KEEP_LAST
+    assert qos(topics.REFERENCE).durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert qos(topics.CLOCK).reliability == ReliabilityPolicy.BEST_EFFORT
+    assert qos(topics.MEASUREMENT, depth=500).depth == 500
+    assert qos(topics.MEASUREMENT).history == HistoryPolicy.KEEP_LAST
     with pytest.raises(ValueError):
         qos_from_dict({"reliability": "unknown"})
     with pytest.raises(ValueError):
@@ -250,83 +251,84 @@ def test_perturbations_and_scenario_overrides():
     assert dict(perturbations_of(p)) == {"L1": 0.8, "torque_gain": 1.3}
     with pytest.raises(ValueError, match="positive"):
         Perturbations(m=0.0)
-    ov = L.parse_param_overrides(
+    ov = launch.parse_param_overrides(
         ["plant:perturb.m=0.7", "controller:mpc.hp=60", "plant:command_timeout_s=0.5",
          "observer:observer.convergence_radius=0.9", "plant:control_dt_s=0.01"], "mpc")
-    sc = L.apply_scenario_overrides(Scenario(), ov)
+    sc = launch.apply_scenario_overrides(Scenario(), ov)
     assert dict(sc.perturb) == {"m": 0.7}
     assert sc.mpc.hp == 60 and sc.observer.convergence_radius == 0.9
     assert sc.control_dt_s == 0.01
-    plant = L.node_parameters(sc, "plant", "lockstep", overrides=ov)
+    plant = launch.node_parameters(sc, "plant", "lockstep", overrides=ov)
     assert plant["command_timeout_s"] == 0.5 and plant["perturb.m"] == 0.7
     assert plant["start"] == "trigger" and "use_sim_time" not in plant
-    ctrl = L.node_parameters(sc, "controller", "lockstep", overrides=ov)
+    ctrl = launch.node_parameters(sc, "controller", "lockstep", overrides=ov)
     assert ctrl["mpc.hp"] == 60 and ctrl["use_sim_time"] is True
     assert "command_timeout_s" not in ctrl
     for bad, msg in (("plant:nope=1", "no parameter"), ("pid:pid.kp=1", "node must be"),
                      ("plant:duration_s=abc", "expected a number"), ("plant", "NODE:NAME")):
         with pytest.raises(ValueError, match=msg):
-            L.parse_param_overrides([bad], "mpc")
+            launch.parse_param_overrides([bad], "mpc")
     with pytest.raises(ValueError, match="hc"):
-        L.apply_scenario_overrides(Scenario(), L.parse_param_overrides(
+        launch.apply_scenario_overrides(Scenario(), launch.parse_param_overrides(
             ["controller:mpc.hc=100"], "mpc"))
 
 
 def test_expected_matches_counts_every_endpoint():
-    e = L.expected_matches("mpc", "lockstep")
+    e = launch.expected_matches("mpc", "lockstep")
     assert e["plant"]["pub /flexmpc/measurement"] == 2          # observer, recorder
     assert e["plant"]["pub /clock"] == 4                        # 3 sim-time nodes + recorder
     assert e["controller"]["pub /flexmpc/torque_command"] == 3  # plant, observer, recorder
     assert e["recorder"]["sub /diagnostics"] == 4
     assert e["controller"]["sub /flexmpc/reference"] == 1       # the launcher
-    r = L.expected_matches("pid", "realtime")
+    r = launch.expected_matches("pid", "realtime")
     assert "pub /clock" not in r["plant"] and "observer" not in r
     assert r["pid"]["pub /flexmpc/torque_command"] == 2         # plant, recorder
-    with pytest.raises(L.LaunchError):
-        L.graph_nodes("none")
+    with pytest.raises(launch.LaunchError):
+        launch.graph_nodes("none")
 
 
 def test_expected_matches_of_the_composed_layout():
     """Observer and controller in one process hand estimates and commands over in-process:
     no subscription of theirs to each other's topic, the recorder still gets both."""
-    e = L.expected_matches("mpc", "realtime", layout="composed")
+    e = launch.expected_matches("mpc", "realtime", layout="composed")
     assert "sub /flexmpc/state_estimate" not in e["controller"]
     assert "sub /flexmpc/torque_command" not in e["observer"]
     assert e["observer"]["pub /flexmpc/state_estimate"] == 1    # the recorder
     assert e["controller"]["pub /flexmpc/torque_command"] == 2  # plant, recorder
-    assert L.graph_processes("mpc", "composed") == {
-        "recorder": ("recorder",), L.COMPOSED: ("observer", "controller"), "plant": ("plant",)}
-    assert L.graph_processes("pid", "composed") == {
+    assert launch.graph_processes("mpc", "composed") == {
+        "recorder": ("recorder",), launch.COMPOSED: ("observer", "controller"), "plant": ("plant",)}
+    assert launch.graph_processes("pid", "composed") == {
         "recorder": ("recorder",), "pid": ("pid",), "plant": ("plant",)}
-    with pytest.raises(L.LaunchError, match="layout"):
-        L.graph_processes("mpc", "threads")
+    with pytest.raises(launch.LaunchError, match="layout"):
+        launch.graph_processes("mpc", "threads")
 
 
 def test_cpu_plan_separates_the_plant_from_the_controller_side():
-    names = L.graph_processes("mpc", "composed")
-    assert L.cpu_plan(names, [0, 1]) == {"recorder": 0, L.COMPOSED: 1, "plant": 0}
-    assert L.cpu_plan(names, [4, 2, 7]) == {"recorder": 7, L.COMPOSED: 4, "plant": 2}
-    two = L.graph_processes("mpc", "processes")
-    assert L.cpu_plan(two, [0, 1])["observer"] == L.cpu_plan(two, [0, 1])["controller"] == 1
-    assert L.cpu_plan(names, [3]) == {}
+    names = launch.graph_processes("mpc", "composed")
+    assert launch.cpu_plan(names, [0, 1]) == {"recorder": 0, launch.COMPOSED: 1, "plant": 0}
+    assert launch.cpu_plan(names, [4, 2, 7]) == {"recorder": 7, launch.COMPOSED: 4, "plant": 2}
+    two = launch.graph_processes("mpc", "processes")
+    assert launch.cpu_plan(two, [0, 1])["observer"] == launch.cpu_plan(two, [0,
+                                                                             1])["controller"] == 1
+    assert launch.cpu_plan(names, [3]) == {}
 
 
 def test_domain_leases_are_exclusive():
-    a = L.lease_domain(probe_s=0.0, candidates=range(200, 206))
-    b = L.lease_domain(probe_s=0.0, candidates=range(200, 206))
+    a = launch.lease_domain(probe_s=0.0, candidates=range(200, 206))
+    b = launch.lease_domain(probe_s=0.0, candidates=range(200, 206))
     try:
         assert a.domain_id != b.domain_id
-        with pytest.raises(L.LaunchError, match="in use"):
-            L.lease_domain(a.domain_id)
+        with pytest.raises(launch.LaunchError, match="in use"):
+            launch.lease_domain(a.domain_id)
     finally:
         a.release()
         b.release()
-    c = L.lease_domain(a.domain_id)  # free again
+    c = launch.lease_domain(a.domain_id)  # free again
     c.release()
-    env = L.child_env(17)
+    env = launch.child_env(17)
     assert env["ROS_DOMAIN_ID"] == "17" and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
-    with pytest.raises(L.LaunchError, match="0..232"):
-        L.lease_domain(500)
+    with pytest.raises(launch.LaunchError, match="0..232"):
+        launch.lease_domain(500)
 
 
 def test_pid_config_replace_keeps_validation():

@@ -226,6 +226,7 @@ def test_small_sweep_on_local_cluster_then_rerun_computes_nothing(tmp_path, caps
     assert row["max_abs_torque_nm"] <= 5.0 + 1e-9
     for name in ("heatmap_settle_0p1mm_ms_L1_E.png", "summary_settle_0p02mm_ms.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "corners fail; worst corner" in (out / "corners.md").read_text()
     # the rerun starts no cluster and computes nothing; the table is the same
     assert main(argv + ["--format", "csv"]) == 0
     again = json.loads(capsys.readouterr().out)

@@ -1,5 +1,5 @@
 # Timing study: a 20 x 20 map over crank length and Young's modulus, 400 closed loops of 1 s
-# (MPC 1 kHz, scenario S0 otherwise) (README, "Studies at scale").
+# (MPC 1 kHz, scenario S0 otherwise) (docs/performance.md, "Studies").
 study: l1_e_400
 base: {controller: mpc, duration_s: 1.0}
 grid:

@@ -1,5 +1,5 @@
 # Timing study: 24 closed loops of 1 s (MPC 1 kHz), run once with --workers 1 and once with
-# --workers 2 to measure the speedup of the embedded LocalCluster (README, "Studies at scale").
+# --workers 2 to measure the speedup of the embedded LocalCluster (docs/performance.md, "Studies").
 study: speedup_24
 base: {controller: mpc, duration_s: 1.0}
 grid:

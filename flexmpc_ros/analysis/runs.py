@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..recording.messages import NS_PER_S
 from ..recording.reader import RunData
 from ..recording.topics import (
     APPLIED_COMMAND,
@@ -51,7 +52,6 @@ from ..recording.topics import (
 )
 from ..sim.metrics import chord_metrics, compute_metrics
 
-NS_PER_S = 1e9
 #: topics published once per plant tick (the measurement only every control period)
 PER_TICK_TOPICS = (PLANT_STATE, APPLIED_COMMAND)
 
@@ -322,6 +322,35 @@ def lost_messages(run: RunData, tick_s: float | None, ts_s: float | None,
     out["messages_lost_holes"] = holes
     out["messages_lost_reported"] = int(max(reported)) if reported else None
     out["plant_tick_gaps"] = gaps
+    return out
+
+
+def recording_shortfall(run: RunData, plant_status: dict, mode: str) -> dict[str, int]:
+    """Per-tick messages the plant published but the recording lacks, by topic.
+
+    ``plant_status`` is the plant's last status as the launcher received it (its ``steps``
+    and ``state``); a plant that finished published one ``plant_state`` per period, plus the
+    final one in lockstep, and one measurement per control period. A recording that ends
+    early (the recorder stopped before it had taken the tail) has no hole between stamps for
+    :func:`lost_messages` to see: this counts it against what was sent. Empty when the plant
+    did not finish or nothing is missing.
+    """
+    if plant_status.get("state") != "finished":
+        return {}
+    try:
+        steps = int(plant_status["steps"])
+    except (KeyError, TypeError, ValueError):
+        return {}
+    want = {PLANT_STATE: steps + (1 if mode == "lockstep" else 0)}
+    ts_s = control_period_s(run)
+    tick_s = _median_spacing_s(run.joint(PLANT_STATE).stamp_ns)
+    if ts_s and tick_s:
+        want[MEASUREMENT] = int(math.ceil(steps / max(1, round(ts_s / tick_s)) - 1e-9))
+    out = {}
+    for topic, n in want.items():
+        got = run.topics[topic].count if topic in run.topics else 0
+        if got < n:
+            out[topic] = n - got
     return out
 
 

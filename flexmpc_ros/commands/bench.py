@@ -16,7 +16,7 @@ def add_arguments(p) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--accuracy-horizon", type=float, default=0.5, metavar="S",
                    help="simulated time compared against the reference integration [s] "
-                        "(the reference is slow: ~1 min per simulated second)")
+                        "(the reference is slow: ~40 s per simulated second)")
     p.add_argument("--repeats", type=int, default=3, help="timing repeats (median reported)")
     p.add_argument("--graph", action="store_true",
                    help="also the ROS 2 figures: the middleware floor (a bare two-process relay), "
@@ -87,25 +87,48 @@ def plant_accuracy(taus: np.ndarray, horizon_s: float) -> dict:
     ref, cached = _cached_reference(model, taus, 1e-3)
     t_ref = time.perf_counter() - t0
     yr = np.array([model.outputs(x) for x in ref])
+    # the reference's own error: its first periods again at 100 times tighter tolerances
+    n_check = min(REFERENCE_CHECK_PERIODS, len(taus))
+    from flexmpc_ros.model.integrator import reference_integrate
+
+    tight = reference_integrate(model, np.zeros(model.nstates), taus[:n_check], 1e-3,
+                                rtol=REFERENCE_RTOL * 1e-2, atol=REFERENCE_ATOL * 1e-2,
+                                f=_compiled_f(model))
     return {
         "plant_error_q_rad": float(np.max(np.abs(ys[:, 0] - yr[:, 0]))),
         "plant_error_u10_rel": float(np.max(np.abs(ys[:, 1] - yr[:, 1]))
                                      / np.max(np.abs(yr[:, 1]))),
         "accuracy_horizon_s": n * 1e-3,
-        "reference": "scipy Radau IIA on the exact f (compiled), rtol 1e-10, atol 1e-12, "
-                     "restarted each 1 ms",
+        "reference": f"scipy Radau IIA on the exact f (compiled), rtol {REFERENCE_RTOL:g}, "
+                     f"atol {REFERENCE_ATOL:g}, restarted each 1 ms",
+        "reference_self_error_q_rad": float(np.max(np.abs(tight[:, -1] - ref[:n_check + 1, -1]))),
+        "reference_self_check_s": n_check * 1e-3,
         "reference_wall_s": t_ref,
         "reference_cached": cached,
     }
 
 
+#: Tolerances of the accuracy reference. Radau at rtol 1e-8 agrees with rtol 1e-10 to about
+#: 1e-14 rad on q (each run checks its first periods, ``reference_self_error_q_rad``), at a
+#: third of the cost; either is eight orders below the figure it judges.
+REFERENCE_RTOL, REFERENCE_ATOL = 1e-8, 1e-10
+REFERENCE_CHECK_PERIODS = 20
+
+
+def _compiled_f(model):
+    from flexmpc_ros.model.integrator import pade_poles
+    from flexmpc_ros.model.kernel import CompiledStep
+
+    return CompiledStep(model, *pade_poles(3, 4)).f    # the same equations, compiled
+
+
 def _cached_reference(model, taus: np.ndarray, dt_s: float):
     """:func:`reference_integrate` from rest, kept on disk between runs: ``(states, cached)``.
 
-    The reference is slow (minutes per simulated second) and a pure function of the model
-    code, the parameters and the torques, so the cache key hashes exactly those: the source of
-    the modules that define ``f`` and the integration, the parameters, the torque profile and
-    the step. Any change to them computes it anew. ``FLEXMPC_CACHE_DIR`` (default
+    The reference is a pure function of the model code, the parameters, the torques and its
+    tolerances, so the cache key hashes exactly those: the source of the modules that define
+    ``f`` and the integration, the parameters, the torque profile, the step and the
+    tolerances. Any change to them computes it anew. ``FLEXMPC_CACHE_DIR`` (default
     ``~/.cache/flexmpc_ros``) holds the files.
     """
     import hashlib
@@ -120,7 +143,7 @@ def _cached_reference(model, taus: np.ndarray, dt_s: float):
         h.update(inspect.getsource(mod).encode())
     h.update(repr(model.params).encode())
     h.update(np.ascontiguousarray(taus, dtype=float).tobytes())
-    h.update(repr(float(dt_s)).encode())
+    h.update(repr((float(dt_s), REFERENCE_RTOL, REFERENCE_ATOL)).encode())
     root = Path(os.environ.get("FLEXMPC_CACHE_DIR", Path.home() / ".cache" / "flexmpc_ros"))
     path = root / f"reference-{h.hexdigest()[:32]}.npy"
     if path.is_file():
@@ -128,11 +151,10 @@ def _cached_reference(model, taus: np.ndarray, dt_s: float):
             return np.load(path), True
         except (OSError, ValueError):
             pass                               # unreadable: compute it again
-    from flexmpc_ros.model.integrator import pade_poles, reference_integrate
-    from flexmpc_ros.model.kernel import CompiledStep
+    from flexmpc_ros.model.integrator import reference_integrate
 
-    f = CompiledStep(model, *pade_poles(3, 4)).f    # the same equations, compiled
-    ref = reference_integrate(model, np.zeros(model.nstates), taus, dt_s, f=f)
+    ref = reference_integrate(model, np.zeros(model.nstates), taus, dt_s,
+                              rtol=REFERENCE_RTOL, atol=REFERENCE_ATOL, f=_compiled_f(model))
     try:
         root.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npy")
@@ -231,7 +253,9 @@ def _emit(args, out: dict, t_start: float) -> int:
               f"{out['plant_step_numpy_us']:.0f} us on the numpy path (same run): "
               f"{out['plant_speedup_vs_numpy']:.1f} x; reference "
               f"{'from the cache' if out.get('reference_cached') else 'computed'} in "
-              f"{out.get('reference_wall_s', 0.0):.1f} s")
+              f"{out.get('reference_wall_s', 0.0):.1f} s; its own error (first "
+              f"{out.get('reference_self_check_s', 0.0) * 1e3:g} ms against 100 times tighter "
+              f"tolerances) {out.get('reference_self_error_q_rad', float('nan')):.1e} rad")
     g = out.get("graph")
     if g:
         fl = g["floor"]

@@ -44,7 +44,7 @@ def _record_inprocess(controller, fc, duration, bag: Path) -> str:
 
 
 def _record_ros(controller, fc, duration, bag: Path) -> str:
-    from flexmpc_ros.ros.launcher import run_graph
+    from flexmpc_ros.ros.launch import run_graph
 
     res = run_graph(_scenario(controller, fc, duration), mode="lockstep", bag=str(bag))
     if res.fault:

@@ -33,19 +33,9 @@ def add_arguments(parser) -> None:
 
 def jsonable(obj):
     """Replace non-finite floats by None and numpy scalars/arrays by Python values."""
-    import numpy as np
+    from ..analysis.json_values import clean_json
 
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+    return clean_json(obj)
 
 
 def load_run(path: str, prog: str):

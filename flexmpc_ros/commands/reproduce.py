@@ -136,15 +136,14 @@ def _git_commit() -> str | None:
     return s if r.returncode == 0 and len(s) == 40 else None
 
 
-def _section_jobs(R, results: dict, out: Path) -> list:
-    return [(k, f"report: {k}", R.build_section,
-             {"key": k, "results": R.section_inputs(k, results), "out_dir": out})
-            for k in R.STUDY_KEYS]
+def _section_jobs(report, results: dict, out: Path) -> list:
+    return [(k, f"report: {k}", report.build_section,
+             {"key": k, "results": report.section_inputs(k, results), "out_dir": out})
+            for k in report.STUDY_KEYS]
 
 
 def run(args) -> int:
-    from flexmpc_ros.analysis import report as R
-    from flexmpc_ros.analysis import studies as S
+    from flexmpc_ros.analysis import report, studies
     from flexmpc_ros.sim.metrics import PAPER_TABLE2, format_tables
 
     parser = args._parser
@@ -167,13 +166,13 @@ def run(args) -> int:
         argv.append("--json")
     started = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S")
     t0 = time.perf_counter()
-    tasks = S.plan(quick=args.quick)
-    bar = ProgressBar(len(tasks) + len(R.STUDY_KEYS))
+    tasks = studies.plan(quick=args.quick)
+    bar = ProgressBar(len(tasks) + len(report.STUDY_KEYS))
     sim_jobs = [(t.key, t.label, t.fn, t.kwargs) for t in tasks]
     if jobs == 1:
         results = run_jobs(sim_jobs, None, bar)
         t_sim = time.perf_counter() - t0
-        done = run_jobs(_section_jobs(R, results, out), None, bar)
+        done = run_jobs(_section_jobs(report, results, out), None, bar)
     else:
         # the study engine's cluster (flexmpc_ros.studies.engine): a LocalCluster of `jobs`
         # worker processes, used through its concurrent.futures interface
@@ -183,9 +182,9 @@ def run(args) -> int:
             ex = client.get_executor()
             results = run_jobs(sim_jobs, ex, bar)
             t_sim = time.perf_counter() - t0
-            done = run_jobs(_section_jobs(R, results, out), ex, bar)
-    sections = [done[k] for k in R.STUDY_KEYS]
-    targets = R.evaluate_targets(sections)
+            done = run_jobs(_section_jobs(report, results, out), ex, bar)
+    sections = [done[k] for k in report.STUDY_KEYS]
+    targets = report.evaluate_targets(sections)
     wall = time.perf_counter() - t0
     meta = {
         "command": shlex.join(argv),
@@ -201,10 +200,10 @@ def run(args) -> int:
         "git_commit": _git_commit(),
         "cwd": os.getcwd(),
     }
-    md_path, json_path, doc = R.write_report(sections, targets, meta, R.run_records(results),
-                                             out)
+    md_path, json_path, doc = report.write_report(sections, targets, meta,
+                                                  report.run_records(results), out)
     bar.close(f"{len(tasks)} simulations in {t_sim:.1f} s, report in {wall:.1f} s")
-    table = format_tables(R.table2_rows(results), PAPER_TABLE2)
+    table = format_tables(report.table2_rows(results), PAPER_TABLE2)
     n_pass = sum(t["pass"] for t in targets)
     human = [
         "Table 2 (S0" + (", quick: shortened runs" if args.quick else "") + "):",

@@ -5,7 +5,7 @@ The scenario options are those of ``flexmpc simulate`` (same defaults: S0), so
 metrics. ``--param NODE:NAME=VALUE`` sets any declared ROS parameter of a node (``ros2 param``
 names: ``controller:mpc.hp=155``, ``plant:command_timeout_s=0.5``); scenario parameters
 (``control_dt_s``, ``model.*``, ``perturb.*``, ``observer.*``, ``mpc.*``, ``pid.*`` ...) are the
-run's and reach every node that uses them. See :mod:`flexmpc_ros.ros.launcher` for how the graph
+run's and reach every node that uses them. See :mod:`flexmpc_ros.ros.launch` for how the graph
 is started, connected and stopped.
 
 Exit status: 0 after a complete run; 1 when a node failed to start, the graph did not connect,
@@ -73,7 +73,7 @@ def add_arguments(p) -> None:
                    help="MPC graph: observer and controller nodes composed in one process "
                         "(the default) or each in its own process (the default with --inject: "
                         "the faults kill or stop one of them)")
-    from flexmpc_ros.ros.inject import CLI_CASES  # no rclpy there
+    from flexmpc_ros.ros.faults.cases import CLI_CASES  # no rclpy there
 
     p.add_argument("--inject", default=None, metavar="CASE[@T_S]", action="append",
                    help=f"realtime mode: inject a fault at T_S s of the run ({', '.join(CLI_CASES)}"
@@ -90,14 +90,15 @@ def _default_bag(controller: str, mode: str) -> str:
 
 
 def run(args) -> int:
+    from flexmpc_ros.analysis.faults import fault_report, format_report
     from flexmpc_ros.commands.simulate import scenario_from_args
-    from flexmpc_ros.ros import launcher as L
+    from flexmpc_ros.ros import launch
 
     parser = args._parser
     scenario = scenario_from_args(args, parser)
     try:
-        overrides = L.parse_param_overrides(args.param, args.controller)
-        scenario = L.apply_scenario_overrides(scenario, overrides)
+        overrides = launch.parse_param_overrides(args.param, args.controller)
+        scenario = launch.apply_scenario_overrides(scenario, overrides)
     except ValueError as exc:
         parser.error(str(exc))
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
@@ -117,7 +118,8 @@ def run(args) -> int:
     bag = args.bag or _default_bag(args.controller, args.mode)
     injector = None
     if args.inject is not None:
-        from flexmpc_ros.ros import inject as I
+        from flexmpc_ros.ros.faults.cases import parse_injects
+        from flexmpc_ros.ros.faults.injector import FaultInjector
 
         if args.mode != "realtime":
             parser.error("--inject needs --mode realtime")
@@ -125,17 +127,17 @@ def run(args) -> int:
             parser.error("--inject needs --layout processes (it kills and stops the observer "
                          "and the controller one at a time)")
         try:
-            faults = I.parse_injects(args.inject, scenario.duration_s, args.controller)
+            planned = parse_injects(args.inject, scenario.duration_s, args.controller)
         except ValueError as exc:
             parser.error(str(exc))
-        injector = I.FaultInjector(faults, rt_priority=args.rt_priority)
+        injector = FaultInjector(planned, rt_priority=args.rt_priority)
 
     def on_term(signum, frame):
         raise KeyboardInterrupt
 
     old = signal.signal(signal.SIGTERM, on_term)
     try:
-        res = L.run_graph(
+        res = launch.run_graph(
             scenario, mode=args.mode, bag=bag, overrides=overrides, domain_id=args.domain_id,
             discovery=args.discovery, connect_timeout_s=args.connect_timeout,
             log_dir=args.log_dir, rt_priority=args.rt_priority, on_started=injector,
@@ -143,7 +145,7 @@ def run(args) -> int:
             foxglove_port=args.foxglove or 0,
             announce=lambda text: print(f"flexmpc run: {text}", file=sys.stderr, flush=True),
         )
-    except L.LaunchError as exc:
+    except launch.LaunchError as exc:
         print(f"flexmpc run: error: {exc}", file=sys.stderr)
         if exc.plant_status is not None and injector is not None:
             _report_partial(exc.plant_status, injector, bag)
@@ -164,6 +166,14 @@ def run(args) -> int:
         print(f"flexmpc run: error: {reason}", file=sys.stderr)
         return 1
     out = dict(metrics)
+    from flexmpc_ros.analysis.runs import recording_shortfall
+
+    short = recording_shortfall(run_data, res.plant_status, res.mode)
+    out["messages_lost_tail"] = sum(short.values())
+    if short:
+        out["messages_lost"] = (out.get("messages_lost") or 0) + out["messages_lost_tail"]
+        print("flexmpc run: warning: the recording lacks messages the plant sent: "
+              + ", ".join(f"{t} {n}" for t, n in short.items()), file=sys.stderr)
     out.update({
         "bag": res.bag, "mode": res.mode, "controller": res.controller,
         "domain_id": res.domain_id, "wall_s": res.wall_s, "connect_s": res.connect_s,
@@ -189,7 +199,7 @@ def run(args) -> int:
     status_code = 0 if res.fault is None else 1
     fault_reports = None
     if injector is not None:
-        fault_reports = I.fault_report(run_data, injector)
+        fault_reports = fault_report(run_data, injector)
         out["faults"] = fault_reports
     if args.json:
         emit_json(out)
@@ -209,7 +219,7 @@ def run(args) -> int:
     if res.fault:
         print(f"plant fault: {res.fault}")
     if fault_reports is not None:
-        print(I.format_report(fault_reports))
+        print(format_report(fault_reports))
     print(f"recorded to {res.bag}")
     return status_code
 
@@ -217,8 +227,8 @@ def run(args) -> int:
 def _report_partial(plant_status: dict, injector, bag) -> None:
     """The run went through but the recorder failed (``--inject disk-full``): what the plant
     did, and the fault figures from what the recording holds up to its last flush."""
+    from flexmpc_ros.analysis.faults import fault_report, format_report
     from flexmpc_ros.recording.reader import read_run
-    from flexmpc_ros.ros import inject as I
 
     print(f"the control loop ran to its end without the recorder: plant {plant_status.get('state')}"
           f", {plant_status.get('steps')} periods, {plant_status.get('watchdog_periods')} "
@@ -228,5 +238,5 @@ def _report_partial(plant_status: dict, injector, bag) -> None:
     except Exception as exc:  # noqa: BLE001 - a report, not the run's outcome
         print(f"recording {bag} unreadable: {exc}")
         return
-    print(I.format_report(I.fault_report(run, injector)))
+    print(format_report(fault_report(run, injector)))
     print(f"recorded to {bag} (up to the recorder's last flush; truncated: {run.truncated})")

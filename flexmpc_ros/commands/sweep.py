@@ -55,6 +55,12 @@ def _resolve(study: str) -> Path:
     return p
 
 
+def _fmt(v) -> str:
+    """A slice value for a title or file name: numbers in %g, anything else (a controller
+    name) as it is."""
+    return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+
+
 def _plots(study, rows, out: Path) -> list[str]:
     from flexmpc_ros.analysis.maps import heatmap_grid, plot_heatmap, plot_summary
 
@@ -65,10 +71,10 @@ def _plots(study, rows, out: Path) -> list[str]:
         grid = heatmap_grid(rows, h.x, h.y, h.value, at, axes[h.x].values, axes[h.y].values)
         rest = [a for a in axes if a not in (h.x, h.y)]
         free = [a for a in rest if a not in at]
-        parts = [f"{k} = {v:g}" for k, v in at.items()]
+        parts = [f"{k} = {_fmt(v)}" for k, v in at.items()]
         if free:
             parts.append(f"worst case over {', '.join(free)}")
-        name = f"heatmap_{h.value}_{h.x}_{h.y}" + "".join(f"_{k}{v:g}" for k, v in at.items())
+        name = f"heatmap_{h.value}_{h.x}_{h.y}" + "".join(f"_{k}{_fmt(v)}" for k, v in at.items())
         files.append(plot_heatmap(
             grid, out / f"{name}.png", xlabel=f"{h.x} (true plant / model)" if h.x != "mesh"
             else h.x, ylabel=f"{h.y} (true plant / model)", value_label=VALUE_LABELS.get(
@@ -142,6 +148,11 @@ def _run(args, study, points) -> int:
 
     _, rows = table_rows(points, results)
     plots = [] if args.no_plots else _plots(study, rows, out)
+    from flexmpc_ros.studies.corners import corner_table
+
+    corners = corner_table(study, rows)
+    if corners:
+        (out / "corners.md").write_text(corners)
     n_unstable = sum(not r["stable"] for r in rows)
     doc = {
         "study": study.name,

@@ -43,12 +43,15 @@ obeys :math:`e(k|k) = (I - L C) A\, e(k-1|k-1)`, whose poles lie inside :math:`|
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numba
 import numpy as np
-import scipy.linalg
 
+from flexmpc_ros.config import config_field as _f
+from flexmpc_ros.config import validate_fields
+from flexmpc_ros.control.riccati import solve_filter_riccati
 from flexmpc_ros.model.linear import LinearSystem
 
 DISTURBANCE_MODELS = ("none", "output", "input")
@@ -105,102 +108,42 @@ class ObserverConfig:
       ``convergence_radius < 1`` they still converge within that radius.
     """
 
-    torque_noise_std_nm: float = field(
-        default=0.2,
-        metadata={
-            "doc": "process noise on the torque input, entering through B (model error, "
-            "torque ripple); must be > 0",
-            "unit": "N m",
-            "min": 1e-15,
-        },
-    )
-    state_noise_scale: float = field(
-        default=1.0,
-        metadata={
-            "doc": "independent noise on every plant state, as a multiple of the standard "
-            "deviation the torque noise gives that state: Q += (scale * torque_noise_std)^2 * "
-            "diag(B B^T); 0 keeps the torque noise alone (rank one)",
-            "unit": "1",
-            "min": 0.0,
-        },
-    )
-    convergence_radius: float = field(
-        default=0.8,
-        metadata={
-            "doc": "prescribed degree of stability alpha: the gain is the Kalman gain of the "
-            "model with A/alpha (exponential data weighting, a fading-memory filter), so every "
-            "pole of the estimation error dynamics lies inside |z| < alpha; 1 gives the "
-            "standard Kalman filter",
-            "unit": "1",
-            "min": 0.05,
-            "max": 1.0,
-        },
-    )
-    q_noise_std_rad: float = field(
-        default=1e-5,
-        metadata={"doc": "measurement noise of the crank encoder q", "unit": "rad", "min": 1e-15},
-    )
-    u10_noise_std_m: float = field(
-        default=1e-6,
-        metadata={
-            "doc": "measurement noise of the follower mid-span deflection u10",
-            "unit": "m",
-            "min": 1e-15,
-        },
-    )
-    disturbance: str = field(
-        default="none",
-        metadata={
-            "doc": "offset-free disturbance model: 'none', 'output' (integrators on the "
-            "measured outputs) or 'input' (integrator on the torque)",
-            "unit": "",
-        },
-    )
-    output_disturbance_std_q_rad: float = field(
-        default=1e-6,
-        metadata={
-            "doc": "noise driving the integrated output disturbance on q (disturbance='output')",
-            "unit": "rad",
-            "min": 1e-15,
-        },
-    )
-    output_disturbance_std_u10_m: float = field(
-        default=1e-7,
-        metadata={
-            "doc": "noise driving the integrated output disturbance on u10_local "
-            "(disturbance='output')",
-            "unit": "m",
-            "min": 1e-15,
-        },
-    )
-    input_disturbance_std_nm: float = field(
-        default=0.01,
-        metadata={
-            "doc": "noise driving the integrated torque disturbance (disturbance='input')",
-            "unit": "N m",
-            "min": 1e-15,
-        },
-    )
+    #: Named tunings (:func:`flexmpc_ros.config.preset`). ``"closed_loop"``: the plain
+    #: steady-state Kalman filter (``convergence_radius = 1``), for the closed loop: the faster
+    #: default (radius 0.8, used by the observer study) converges in ~15 ms but leaves the loop
+    #: unstable under the paper's L1 and E mismatches.
+    PRESETS: ClassVar[dict[str, dict]] = {"closed_loop": dict(convergence_radius=1.0)}
+
+    torque_noise_std_nm: float = _f(
+        0.2, "process noise on the torque input, entering through B (model error, torque "
+        "ripple); must be > 0", "N m", 1e-15)
+    state_noise_scale: float = _f(
+        1.0, "independent noise on every plant state, as a multiple of the standard deviation "
+        "the torque noise gives that state: Q += (scale * torque_noise_std)^2 * diag(B B^T); 0 "
+        "keeps the torque noise alone (rank one)", "1", 0.0)
+    convergence_radius: float = _f(
+        0.8, "prescribed degree of stability alpha: the gain is the Kalman gain of the model "
+        "with A/alpha (exponential data weighting, a fading-memory filter), so every pole of "
+        "the estimation error dynamics lies inside |z| < alpha; 1 gives the standard Kalman "
+        "filter", "1", 0.05, 1.0)
+    q_noise_std_rad: float = _f(1e-5, "measurement noise of the crank encoder q", "rad", 1e-15)
+    u10_noise_std_m: float = _f(
+        1e-6, "measurement noise of the follower mid-span deflection u10", "m", 1e-15)
+    disturbance: str = _f(
+        "none", "offset-free disturbance model: 'none', 'output' (integrators on the measured "
+        "outputs) or 'input' (integrator on the torque)", choices=DISTURBANCE_MODELS)
+    output_disturbance_std_q_rad: float = _f(
+        1e-6, "noise driving the integrated output disturbance on q (disturbance='output')",
+        "rad", 1e-15)
+    output_disturbance_std_u10_m: float = _f(
+        1e-7, "noise driving the integrated output disturbance on u10_local "
+        "(disturbance='output')", "m", 1e-15)
+    input_disturbance_std_nm: float = _f(
+        0.01, "noise driving the integrated torque disturbance (disturbance='input')", "N m",
+        1e-15)
 
     def __post_init__(self):
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name == "disturbance":
-                continue
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"ObserverConfig.{f.name} must be a real number, got {value!r}")
-            if not math.isfinite(value):
-                raise ValueError(f"ObserverConfig.{f.name} must be finite, got {value!r}")
-            lo, hi = f.metadata.get("min"), f.metadata.get("max")
-            if lo is not None and value < lo:
-                raise ValueError(f"ObserverConfig.{f.name} must be >= {lo}, got {value!r}")
-            if hi is not None and value > hi:
-                raise ValueError(f"ObserverConfig.{f.name} must be <= {hi}, got {value!r}")
-        if self.disturbance not in DISTURBANCE_MODELS:
-            raise ValueError(
-                f"ObserverConfig.disturbance must be one of {DISTURBANCE_MODELS}, "
-                f"got {self.disturbance!r}"
-            )
+        validate_fields(self)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -271,110 +214,6 @@ def _unobservable_at_one(A: np.ndarray, C: np.ndarray) -> bool:
     s = np.linalg.svd(M, compute_uv=False)
     tol = max(M.shape) * np.finfo(float).eps * max(s[0], 1.0) * 1e3
     return bool(s[-1] <= tol)
-
-
-def _riccati_residual(A, C, Q, R, P) -> float:
-    S = C @ P @ C.T + R
-    res = A @ P @ A.T - A @ P @ C.T @ np.linalg.solve(S, C @ P @ A.T) + Q - P
-    return float(np.linalg.norm(res) / max(np.linalg.norm(P), np.linalg.norm(Q), 1e-300))
-
-
-def _doubling(A, C, Q, R, max_iter=60):
-    """Structured doubling algorithm for the filter DARE (no inverse of A needed)."""
-    n = A.shape[0]
-    I = np.eye(n)
-    Ak, Gk, Hk = A.T.copy(), C.T @ np.linalg.solve(R, C), Q.copy()
-    for _ in range(max_iter):
-        W = I + Gk @ Hk
-        WA, WG = np.linalg.solve(W, Ak), np.linalg.solve(W, Gk)
-        H_new = Hk + Ak.T @ Hk @ WA
-        Gk = Gk + Ak @ WG @ Ak.T
-        Ak = Ak @ WA
-        H_new, Gk = 0.5 * (H_new + H_new.T), 0.5 * (Gk + Gk.T)
-        if not np.all(np.isfinite(H_new)):
-            break
-        done = np.linalg.norm(H_new - Hk) <= 1e-13 * np.linalg.norm(H_new)
-        Hk = H_new
-        if done:
-            break
-    return Hk
-
-
-def solve_filter_riccati(A, C, Q, R, tol=1e-6) -> tuple[np.ndarray, str]:
-    r"""Steady a-priori covariance of the Kalman filter: the solution of the DARE.
-
-    .. math::
-        P = A P A^T - A P C^T (C P C^T + R)^{-1} C P A^T + Q
-
-    The plant's discrete model is badly scaled (states in m and rad next to velocities,
-    elastic modes up to several kHz that a 1 ms ZOH turns into eigenvalues near 1e-8, so
-    ``cond(A)`` is about 1e18). The problem is therefore first scaled, :math:`x = T z` with
-    :math:`T = \operatorname{diag}(\sqrt{Q_{ii}})` and the outputs by :math:`R^{-1/2}`, and
-    solved with :func:`scipy.linalg.solve_discrete_are`; if that fails or its relative
-    residual exceeds ``tol``, a structured doubling iteration (which needs no inverse of
-    :math:`A`) is used instead.
-
-    Parameters
-    ----------
-    A : ndarray, shape ``(n, n)``
-    C : ndarray, shape ``(p, n)``
-    Q : ndarray, shape ``(n, n)``, symmetric positive semi-definite
-    R : ndarray, shape ``(p, p)``, diagonal positive definite
-    tol : float
-        Largest accepted relative residual of the scaled equation (Frobenius norm, relative
-        to the larger of the solution's and :math:`Q`'s).
-
-    Returns
-    -------
-    P : ndarray, shape ``(n, n)``
-    method : str
-        ``"scipy"`` or ``"doubling"``.
-
-    Raises
-    ------
-    ValueError
-        If neither method gives a finite solution with a residual below ``tol``.
-    """
-    d = np.sqrt(np.clip(np.diag(Q), 0.0, None))
-    t = np.where(d > 0.0, d, 1.0)
-    r = np.sqrt(np.diag(R))
-    As = A * (t[None, :] / t[:, None])
-    Cs = C * t[None, :] / r[:, None]
-    Qs = Q / np.outer(t, t)
-    unscale = np.outer(t, t)
-    residuals = []
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        for method in ("scipy", "doubling"):
-            result = _try_riccati(method, As, Cs, Qs, tol, residuals)
-            if result is not None:
-                return result * unscale, method
-    raise ValueError(
-        "no solution of the Kalman filter Riccati equation within relative residual "
-        f"{tol:.0e} ({'; '.join(residuals)}); the model may not be detectable with this noise "
-        "setting"
-    )
-
-
-def _try_riccati(method, As, Cs, Qs, tol, residuals):
-    """One solver on the scaled problem (unit R); the solution or None (reason appended)."""
-    eye = np.eye(Cs.shape[0])
-    try:
-        if method == "scipy":
-            Ps = scipy.linalg.solve_discrete_are(As.T, Cs.T, Qs, eye)
-        else:
-            Ps = _doubling(As, Cs, Qs, eye)
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        residuals.append(f"{method}: {exc}")
-        return None
-    Ps = 0.5 * (Ps + Ps.T)
-    if not np.all(np.isfinite(Ps)):
-        residuals.append(f"{method}: not finite")
-        return None
-    res = _riccati_residual(As, Cs, Qs, eye, Ps)
-    if not res <= tol:
-        residuals.append(f"{method}: relative residual {res:.2e}")
-        return None
-    return Ps
 
 
 class KalmanObserver:

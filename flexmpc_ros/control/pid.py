@@ -34,9 +34,13 @@ equal to the current one, so the derivative starts at zero.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
+
+from flexmpc_ros.config import config_field as _f
+from flexmpc_ros.config import validate_fields
 
 ANTIWINDUP_MODES = ("none", "back_calculation", "conditional_integration")
 DERIVATIVE_MODES = ("measurement", "error")
@@ -55,87 +59,40 @@ class PidConfig:
     benchmark re-tunes the PID to the MPC's rise time as the paper did.
     """
 
+    #: Named tunings (:func:`flexmpc_ros.config.preset`). ``"realtime_delay"``: for a loop with
+    #: one period of transport delay (the realtime ROS 2 graph, where the plant applies a command
+    #: from its next tick). With one period of delay the default tuning has almost no margin at
+    #: the third mode (linearized loop: an unstable pair at 134 Hz, spectral radius 1.053, which
+    #: drives the realtime plant to a dead point within 0.34 s); this one keeps every
+    #: closed-loop pole inside the unit circle with zero or one period of delay (linear analysis
+    #: at q0 = 0) and the rise time (137 ms against 134 ms), at the cost of damping: about 57 %
+    #: overshoot instead of 35 % (docs/design.md, "PID in realtime").
+    PRESETS: ClassVar[dict[str, dict]] = {"realtime_delay": dict(kp=2.0, kd=0.1, tf_s=0.04)}
+
     # defaults tuned on scenario S0 (nonlinear plant) to move the crank about as fast as the MPC,
     # as the paper did: rise 134 ms (MPC 141 ms), overshoot 34.7 %, |u10| < 0.02 mm after
     # 2.15 s (`flexmpc simulate --controller pid`). Much higher gains excite the 545 Hz hub
     # wind-up mode, above the 500 Hz Nyquist frequency, and lose stability (kp 10, kd 0.35).
-    kp: float = field(
-        default=3.0,
-        metadata={"doc": "proportional gain", "unit": "N m/rad", "min": 0.0},
-    )
-    ki: float = field(
-        default=0.3,
-        metadata={"doc": "integral gain", "unit": "N m/(rad s)", "min": 0.0},
-    )
-    kd: float = field(
-        default=0.2,
-        metadata={"doc": "derivative gain", "unit": "N m s/rad", "min": 0.0},
-    )
-    tf_s: float = field(
-        default=0.002,
-        metadata={
-            "doc": "time constant of the first-order filter on the derivative (0: unfiltered "
-            "backward difference); a few control periods keeps encoder noise out",
-            "unit": "s",
-            "min": 0.0,
-        },
-    )
-    derivative_on: str = field(
-        default="measurement",
-        metadata={
-            "doc": "signal differentiated: 'measurement' (-q, no kick on reference steps) or "
-            "'error' (q_ref - q)",
-            "unit": "",
-        },
-    )
-    u_min_nm: float = field(
-        default=-5.0,
-        metadata={"doc": "lower clamp of the torque command", "unit": "N m"},
-    )
-    u_max_nm: float = field(
-        default=5.0,
-        metadata={"doc": "upper clamp of the torque command", "unit": "N m"},
-    )
-    antiwindup: str = field(
-        default="back_calculation",
-        metadata={
-            "doc": "anti-windup strategy: 'none', 'back_calculation' or "
-            "'conditional_integration'",
-            "unit": "",
-        },
-    )
-    kb_per_s: float = field(
-        default=2.4,
-        metadata={
-            "doc": "back-calculation gain (used by 'back_calculation' only); default about "
-            "1/sqrt(Ti Td) = 1/sqrt(3 s * 0.06 s) for the default gains",
-            "unit": "1/s",
-            "min": 0.0,
-        },
-    )
+    kp: float = _f(3.0, "proportional gain", "N m/rad", 0.0)
+    ki: float = _f(0.3, "integral gain", "N m/(rad s)", 0.0)
+    kd: float = _f(0.2, "derivative gain", "N m s/rad", 0.0)
+    tf_s: float = _f(0.002, "time constant of the first-order filter on the derivative (0: "
+                     "unfiltered backward difference); a few control periods keeps encoder "
+                     "noise out", "s", 0.0)
+    derivative_on: str = _f("measurement", "signal differentiated: 'measurement' (-q, no kick "
+                            "on reference steps) or 'error' (q_ref - q)",
+                            choices=DERIVATIVE_MODES)
+    u_min_nm: float = _f(-5.0, "lower clamp of the torque command", "N m")
+    u_max_nm: float = _f(5.0, "upper clamp of the torque command", "N m")
+    antiwindup: str = _f("back_calculation", "anti-windup strategy: 'none', "
+                         "'back_calculation' or 'conditional_integration'",
+                         choices=ANTIWINDUP_MODES)
+    kb_per_s: float = _f(2.4, "back-calculation gain (used by 'back_calculation' only); default "
+                         "about 1/sqrt(Ti Td) = 1/sqrt(3 s * 0.06 s) for the default gains",
+                         "1/s", 0.0)
 
     def __post_init__(self):
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name in ("derivative_on", "antiwindup"):
-                continue
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"PidConfig.{f.name} must be a real number, got {value!r}")
-            if not math.isfinite(value):
-                raise ValueError(f"PidConfig.{f.name} must be finite, got {value!r}")
-            lo = f.metadata.get("min")
-            if lo is not None and value < lo:
-                raise ValueError(f"PidConfig.{f.name} must be >= {lo}, got {value!r}")
-        if self.derivative_on not in DERIVATIVE_MODES:
-            raise ValueError(
-                f"PidConfig.derivative_on must be one of {DERIVATIVE_MODES}, "
-                f"got {self.derivative_on!r}"
-            )
-        if self.antiwindup not in ANTIWINDUP_MODES:
-            raise ValueError(
-                f"PidConfig.antiwindup must be one of {ANTIWINDUP_MODES}, "
-                f"got {self.antiwindup!r}"
-            )
+        validate_fields(self)
         if not self.u_min_nm < self.u_max_nm:
             raise ValueError(
                 f"PidConfig needs u_min_nm < u_max_nm, got u_min_nm={self.u_min_nm!r}, "

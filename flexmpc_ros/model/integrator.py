@@ -139,7 +139,7 @@ class FrozenTangentIntegrator:
         self.last_outputs = None
         if self._kernel is not None and self.propagator == "pade34" and self.ddq_tangent:
             status, x_new, acc, y = self._kernel.step(
-                np.asarray(x, dtype=float), tau, dt_s, self.n_frozen, self.n_sub,
+                np.ascontiguousarray(x, dtype=float), tau, dt_s, self.n_frozen, self.n_sub,
                 self.corrector, self._acc)
             if status == 0:
                 self._acc = acc

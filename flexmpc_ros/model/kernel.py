@@ -388,13 +388,50 @@ def _f(x, tau, fc, ic, out):
     return OK
 
 
+def work_sizes(nd):
+    """Lengths of the float, complex and integer scratch arrays of :func:`_step`."""
+    n_vec = max(nd, 9)
+    nf = 5 * 2 * nd + 7 * nd * nd + 16 * n_vec + nd * (3 * nd) + 9
+    return nf, 2 * nd * nd + 2 * nd, 2 * nd
+
+
+@numba.njit(cache=True, nogil=True)
+def _views(nd, work, cwork, iwork):
+    """The named scratch arrays of :func:`_step`, as views into the three flat buffers."""
+    n_vec = max(nd, 9)
+    o = 0
+    xc = work[o:o + 2 * nd]
+    o += 2 * nd
+    a = work[o:o + nd]
+    o += 2 * nd
+    x_m = work[o:o + 2 * nd]
+    o += 2 * nd
+    x1 = work[o:o + 2 * nd]
+    o += 2 * nd
+    x_half = work[o:o + 2 * nd]
+    o += 2 * nd
+    mats = work[o:o + 7 * nd * nd].reshape((7, nd, nd))
+    o += 7 * nd * nd
+    vec = work[o:o + 16 * n_vec].reshape((16, n_vec))
+    o += 16 * n_vec
+    cols = work[o:o + nd * 3 * nd].reshape((nd, 3 * nd))
+    o += nd * 3 * nd
+    ang = work[o:o + 9]
+    lus = cwork[:2 * nd * nd].reshape((2, nd, nd))
+    cvec = cwork[2 * nd * nd:2 * nd * nd + 2 * nd].reshape((2, nd))
+    pivs = iwork[:2 * nd].reshape((2, nd))
+    return xc, a, x_m, x1, x_half, mats, vec, cols, lus, pivs, cvec, ang
+
+
 @numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
-def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
+def _step(x, acc, io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic, work, cwork, iwork):
     """One emulator step on the packed arrays of :class:`CompiledStep` (a status).
 
-    ``io`` is ``[x (2 ndof) | acc (ndof) | y (5)]``: the state and the previous interval's
-    mean acceleration in; the new state, acceleration and outputs ``[q_encoder, u10_local,
-    u9_local, u10_erls, u10_chord]`` out (only on ``OK``).
+    ``x`` (``2 ndof``) and ``acc`` (``ndof``, the previous interval's mean acceleration) are
+    read only. ``io`` receives ``[x_new (2 ndof) | acc_new (ndof) | y (5)]`` with the outputs
+    ``y = [q_encoder, u10_local, u9_local, u10_erls, u10_chord]`` (only on ``OK``).
+    ``work``, ``cwork`` and ``iwork`` are scratch (:func:`work_arrays`), reused between
+    calls so that a step allocates nothing.
     """
     (n, chart, i_ua, i_u9, i_u10, i_u5, i_u6, link_off, ent_i, ent_j, nodes_i, rot_rows,
      rot_link, alpha, beta, J_m, q_dead, cos_by_min, lengths, poles, residues, eq, nodes_s,
@@ -402,18 +439,10 @@ def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
     nd = n + 1
 
     H = dt_s / n_frozen
-    xc = io[:2 * nd].copy()
-    a = io[2 * nd:3 * nd].copy()
-    x_m = np.empty(2 * nd)
-    x1 = np.empty(2 * nd)
-    x_half = np.empty(2 * nd)
-    # work arrays of the passes, allocated once per step
-    mats = np.empty((7, nd, nd))
-    vec = np.empty((16, max(nd, 9)))
-    cols = np.empty((nd, 3 * n + 3))
-    lus = np.empty((2, nd, nd), dtype=np.complex128)
-    pivs = np.empty((2, nd), dtype=np.int64)
-    cvec = np.empty((2, nd), dtype=np.complex128)
+    xc, a, x_m, x1, x_half, mats, vec, cols, lus, pivs, cvec, ang = _views(
+        nd, work, cwork, iwork)
+    xc[:] = x
+    a[:] = acc
     n_eff = max(n_sub, 2) if corrector else n_sub
     for _ in range(n_frozen):
         for i in range(nd):
@@ -436,7 +465,6 @@ def _step(io, tau, dt_s, n_frozen, n_sub, corrector, fc, ic):
             if not math.isfinite(x1[i]):
                 return NOT_FINITE
         xc[:] = x1
-    ang = np.empty(9)
     st = _angles(xc[-1], lengths, q_dead, chart, cos_by_min, ang)
     if st != OK:
         return st
@@ -510,7 +538,15 @@ class CompiledStep:
             np.concatenate(coef, axis=2).ravel(),
         ]).astype(float)
         self._nd = model.ndof
-        self._y0 = np.zeros(5)
+        nf, nc, ni = work_sizes(model.ndof)
+        self._work = np.zeros(nf)
+        self._cwork = np.zeros(nc, dtype=np.complex128)
+        self._iwork = np.zeros(ni, dtype=np.int64)
+        # the kernel does not check bounds: the buffers must hold every view _step takes
+        views = _views(model.ndof, self._work, self._cwork, self._iwork)
+        if views[-1].size != 9 or views[8].shape != (2, model.ndof, model.ndof):
+            raise RuntimeError("kernel scratch sizes (work_sizes) do not match its views")
+        self._n_io = 3 * model.ndof + 5
 
     def f(self, x, tau):
         """``f(x, tau)`` compiled (the equations of ``ErlsModel.f``); ``DeadPointError`` or
@@ -527,9 +563,9 @@ class CompiledStep:
 
     def step(self, x, tau, dt_s, n_frozen, n_sub, corrector, acc):
         nd = self._nd
-        io = np.concatenate((x, acc, self._y0))      # a new buffer: the results are its views
-        st = _step(io, float(tau), float(dt_s), int(n_frozen), int(n_sub), bool(corrector),
-                   self._fc, self._ic)
+        io = np.empty(self._n_io)                    # a new buffer: the results are its views
+        st = _step(x, acc, io, float(tau), float(dt_s), int(n_frozen), int(n_sub),
+                   bool(corrector), self._fc, self._ic, self._work, self._cwork, self._iwork)
         return st, io[:2 * nd], io[2 * nd:3 * nd], io[3 * nd:]
 
 

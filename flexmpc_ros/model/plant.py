@@ -46,7 +46,7 @@ class PlantSnapshot:
 #: The entries of :attr:`PlantSnapshot.outputs` (and of the compiled step's outputs).
 OUTPUTS = ("q", "u10_local", "u9_local", "u10_erls", "u10_chord")
 #: Where :meth:`PlantEmulator.measure`'s entries are in :data:`OUTPUTS`.
-_MEASURED_ROWS = [OUTPUTS.index(name) for name in ("q",) + VIBRATION_OUTPUTS]
+_MEASURED_ROWS = np.array([OUTPUTS.index(name) for name in ("q",) + VIBRATION_OUTPUTS])
 
 
 class PlantFault(RuntimeError):
@@ -175,7 +175,7 @@ class PlantEmulator:
 
     def _set_true_outputs(self, y5: np.ndarray) -> None:
         self._y_all = y5                  # the layout of the compiled step's outputs
-        self._y_true = y5[_MEASURED_ROWS]
+        self._y_true = y5.take(_MEASURED_ROWS)
         self._y_true_of = self.x          # the state they belong to
 
     def _noisy(self, y: np.ndarray) -> np.ndarray:

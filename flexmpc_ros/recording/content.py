@@ -144,7 +144,31 @@ class StateEstimateLayout:
 
 
 def state_estimate(stamp_ns: int, model, observer, layout=None) -> dict:
-    """``/flexmpc/state_estimate`` from the observer's ``x_hat`` (augmented model)."""
+    """``/flexmpc/state_estimate`` from the observer's ``x_hat`` (augmented model); inverse:
+    :func:`state_from_estimate`."""
     layout = layout or StateEstimateLayout(model, observer)
     pos, vel = layout.arrays(observer.x_hat)
     return messages.joint_state(stamp_ns, layout.names, pos, vel)
+
+
+def state_from_estimate(position, velocity, n_elastic: int) -> np.ndarray:
+    """The observer's augmented ``x_hat`` from a ``/flexmpc/state_estimate`` message.
+
+    Inverse of :func:`state_estimate`: the message holds
+    ``position = [q_enc, q, u(n_el), d...]`` and ``velocity = [dq_enc, dq, du(n_el), 0...]``;
+    the state is ``[du(n_el), dq, u(n_el), q, d...]``.
+
+    Parameters
+    ----------
+    position, velocity : array, shape ``(2 + n_elastic + n_d,)``
+    n_elastic : int
+
+    Returns
+    -------
+    ndarray, shape ``(2 * n_elastic + 2 + n_d,)``
+    """
+    pos = np.asarray(position, dtype=float)
+    vel = np.asarray(velocity, dtype=float)
+    ne = int(n_elastic)
+    d = pos[2 + ne:]
+    return np.concatenate([vel[2:2 + ne], vel[1:2], pos[2:2 + ne], pos[1:2], d])

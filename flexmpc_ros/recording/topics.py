@@ -22,9 +22,9 @@ PLANT_STATE = "/flexmpc/plant_state"
 STATE_ESTIMATE = "/flexmpc/state_estimate"
 TORQUE_COMMAND = "/flexmpc/torque_command"
 REFERENCE = "/flexmpc/reference"
-#: Recordings before the plant_state carried the applied command had this topic; the reader
-#: derives it from plant_state's ``crank_command`` joint for newer ones
-#: (:meth:`flexmpc_ros.recording.reader.RunData.joint`).
+#: The applied command as a topic of its own: the layout of recordings whose plant_state has no
+#: ``crank_command`` joint. For the others the reader derives this series from that joint
+#: (:meth:`flexmpc_ros.recording.reader.RunData.joint`), so the analysis reads both alike.
 APPLIED_COMMAND = "/flexmpc/applied_command"
 DIAGNOSTICS = "/diagnostics"
 CLOCK = "/clock"
@@ -112,8 +112,8 @@ CHART_JOINT = "erls_chart"
 #: ``q`` is the crank angle at the motor (encoder), ``q_erls`` the ERLS coordinate.
 #: The last joint of plant_state, ``crank_command``, is the command the plant applies from that
 #: tick: position = age of the measurement it answers [s], velocity = its measurement-to-command
-#: latency at the plant [s], effort = the torque applied [N m] (what the earlier
-#: applied_command topic held, one message per tick fewer).
+#: latency at the plant [s], effort = the torque applied [N m] (what
+#: :data:`APPLIED_COMMAND` holds, with one message per tick fewer).
 COMMAND_JOINT = "crank_command"
 PLANT_STATE_NAMES: tuple[str, ...] = ("q", "q_erls", *ELASTIC_NAMES, *PLANT_OUTPUT_NAMES,
                                       CHART_JOINT, COMMAND_JOINT)
@@ -201,7 +201,8 @@ def default_qos(topic: str, mode: str = "lockstep", control_reader: bool = False
     """A copy of the preset QoS of ``topic`` (reliable, volatile, keep last 10 if not listed).
 
     Writers and the recorder are always reliable: nothing recorded may be lost, and a
-    best-effort recorder lost about half of a run's messages on a loaded host. A reader on the
+    best-effort recorder that falls behind on a loaded host loses messages (about half of a
+    run's plant states). A reader on the
     control path (``control_reader``: the observer, controller, PID and plant taking their
     inputs) is best effort in ``realtime``, ROS 2's sensor-data practice: a late message is no
     use to a 1 kHz loop, and such a reader sends no acknowledgements. In ``lockstep`` it stays

@@ -24,7 +24,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-NS_PER_S = 1_000_000_000
+from ..recording.messages import NS_PER_S
+
 CDR_LE = b"\x00\x01\x00\x00"
 _TIME = struct.Struct("<iI")
 _U32 = struct.Struct("<I")

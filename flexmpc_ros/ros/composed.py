@@ -5,10 +5,11 @@ publishes ``/flexmpc/state_estimate`` for the recorder and anyone else), sharing
 and one executor. What they would send each other through the middleware they hand over
 directly: each estimate (the state vector the controller would decode from the message) goes
 to the controller before it is published, and each command to the observer right after it is
-published. That saves a process (its executor,
-timers and middleware threads) and one hop on the control path, so that measurement ->
-command costs one round trip through the middleware plus the computation: the layout the
-launcher uses by default (``flexmpc run --layout composed``).
+published. That saves a process (its executor, timers and middleware threads) and one hop on
+the control path, so that measurement -> command costs one round trip through the middleware
+plus the computation: the layout the launcher uses by default (``flexmpc run --layout
+composed``). The timing rules stay those of the two nodes' control steps
+(:mod:`flexmpc_ros.sim.loop`).
 
 Parameters: one file for both, with a section per node (``/**/observer``, ``/**/controller``).
 """
@@ -16,8 +17,8 @@ from __future__ import annotations
 
 import sys
 
-from .common import run_node
 from .controller_node import MpcNode
+from .node import run_node
 from .observer_node import ObserverNode
 
 

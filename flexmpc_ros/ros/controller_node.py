@@ -10,6 +10,9 @@ stamp, i.e. the stamp of the measurement it answers.
 - publishes ``/flexmpc/torque_command`` and ``/diagnostics`` (QP status, iterations, solve
   times, fallbacks, stale inputs).
 
+The timing rules below are those of :class:`~flexmpc_ros.sim.loop.MpcStep`, which this node
+calls with each decoded estimate; it publishes the command the step returns.
+
 Bad input and solver trouble:
 
 - an estimate with the wrong names/sizes, or (``realtime``) older than ``stale_after_s``, is
@@ -43,31 +46,18 @@ from dataclasses import dataclass, field, replace
 from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import JointState
 
+from ..config import validate_fields
 from ..control.mpc import LIMIT_FIELDS, SOLVER_FIELDS, WEIGHT_FIELDS
-from ..recording import content
-from ..recording import topics as T
-from . import common
+from ..recording import content, topics
+from ..recording.content import state_from_estimate
+from ..sim.loop import SAFE_COMMANDS, MpcStep
 from .codec import CdrError, JointStateCodec
-from .common import (
-    ERROR,
-    MODES,
-    OK,
-    WARN,
-    Diagnostics,
-    FlexNode,
-    RateMeter,
-    ReferenceInput,
-    Samples,
-    endpoint_counts,
-    pub_qos,
-    qos,
-    run_node,
-    state_from_estimate,
-    wall_ns,
-)
-from .params import NODE_SCALARS, ConfigParameters, ScenarioParameters
-
-SAFE_COMMANDS = ("zero", "hold")
+from .diagnostics import ERROR, OK, WARN, CounterReport, Diagnostics, endpoint_counts
+from .inputs import ReferenceInput
+from .node import MODES, FlexNode, run_node, wall_ns
+from .params import ConfigParameters, ScenarioParameters
+from .qos import QOS_OVERRIDES, pub_qos, qos
+from .statistics import RateMeter, Samples
 
 
 @dataclass(frozen=True)
@@ -76,7 +66,7 @@ class ControllerNodeConfig:
 
     mode: str = field(default="lockstep", metadata={
         "doc": "lockstep (answer every input, waiting for the reference) or realtime",
-        "unit": ""})
+        "unit": "", "choices": MODES})
     stale_after_s: float = field(default=0.005, metadata={
         "doc": "realtime: an input older than this (stamp vs wall clock) gets the safe "
         "command, and after a gap in the inputs this long the next plan starts from zero "
@@ -85,7 +75,7 @@ class ControllerNodeConfig:
         "min": 1e-4, "max": 60.0})
     safe_command: str = field(default="zero", metadata={
         "doc": "command sent for a stale or invalid input: zero (torque) or hold (the last "
-        "command)", "unit": ""})
+        "command)", "unit": "", "choices": SAFE_COMMANDS})
     reference_timeout_s: float = field(default=5.0, metadata={
         "doc": "lockstep: how long an input waits for the first reference", "unit": "s",
         "min": 1e-3, "max": 3600.0})
@@ -94,64 +84,59 @@ class ControllerNodeConfig:
         "max": 60.0})
 
     def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.safe_command not in SAFE_COMMANDS:
-            raise ValueError(
-                f"safe_command must be one of {SAFE_COMMANDS}, got {self.safe_command!r}")
-        for n in ("stale_after_s", "reference_timeout_s", "diagnostics_period_s"):
-            v = getattr(self, n)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{n} must be a positive number, got {v!r}")
+        validate_fields(self)
 
 
 class ControllerBase(FlexNode):
-    """What the MPC and PID nodes share: reference, safe command, parking, diagnostics."""
+    """What the MPC and PID nodes share: reference, command publisher, diagnostics; the timing
+    rules are their control step's (``self.controller_step``, :mod:`flexmpc_ros.sim.loop`)."""
 
     def _setup_common(self, input_topic: str, local_input: bool = False, command_sink=None):
         """Publisher, reference and input; ``local_input``: the input is handed over
         in-process (no subscription); ``command_sink(stamp, tau)`` gets every command right
         after it is published."""
-        self.cmd_codec = JointStateCodec(T.COMMAND_NAMES)
-        qo = common.QOS_OVERRIDES()
+        self.cmd_codec = JointStateCodec(topics.COMMAND_NAMES)
+        qo = QOS_OVERRIDES()
         self.pub_cmd = self.create_publisher(
-            JointState, T.node_topic(T.TORQUE_COMMAND), pub_qos(T.TORQUE_COMMAND),
-            qos_overriding_options=qo)
+            JointState, topics.node_topic(topics.TORQUE_COMMAND),
+            pub_qos(topics.TORQUE_COMMAND), qos_overriding_options=qo)
         self._command_sink = command_sink
         self.reference = ReferenceInput(self, self._on_reference)
         self.sub_in = None if local_input else self.create_subscription(
-            JointState, T.node_topic(input_topic), self.take_input,
+            JointState, topics.node_topic(input_topic), self.take_input,
             qos(input_topic, mode=self.cfg.mode, control_reader=True), raw=True,
             qos_overriding_options=qo)
         self.input_topic = input_topic
-        self.pending = None                 # an input waiting for the reference: a callable
-        self.pending_deadline = 0.0
-        self.last_cmd = 0.0
-        self.safe_sent = False
         self.last_rx: float | None = None
         self.n_in = 0
         self.n_cmd = 0
-        self.n_invalid = 0
-        self.n_stale = 0
-        self.n_safe = 0
-        self.n_no_reference = 0
+        self.n_invalid = 0                  # not decodable, wrong names or sizes
         self.rate = RateMeter()
         self.step_time = Samples(5000)
-        self._last_report: dict[str, int] = {}
+        self._counters = CounterReport()
         self._timer = self.create_timer(0.01, self._on_timer,
                                         clock=Clock(clock_type=ClockType.STEADY_TIME))
 
+    def _step_options(self) -> dict:
+        """The control step's keyword arguments from the node's operation parameters."""
+        c = self.cfg
+        return {"realtime": self.realtime, "stale_after_s": c.stale_after_s,
+                "safe_command": c.safe_command, "reference_timeout_s": c.reference_timeout_s}
+
     def _endpoints(self):
-        subs = {T.REFERENCE: self.reference.sub}
+        subs = {topics.REFERENCE: self.reference.sub}
         if self.sub_in is not None:
             subs[self.input_topic] = self.sub_in
-        return endpoint_counts({T.TORQUE_COMMAND: self.pub_cmd}, subs)
+        return endpoint_counts({topics.TORQUE_COMMAND: self.pub_cmd}, subs)
+
+    def _now_ns(self) -> int:
+        """The time now: the stamps' clock in realtime; lockstep only measures the reference
+        deadline with it."""
+        return wall_ns() if self.realtime else time.monotonic_ns()
 
     # ------------------------------------------------------------------ flow
     def _on_reference(self) -> None:
-        if self.pending is not None:
-            answer, self.pending = self.pending, None
-            answer()
+        self.controller_step.reference_arrived()
 
     def take_input(self, data: bytes) -> None:
         """A serialized input (from the subscription, or handed over in-process)."""
@@ -161,64 +146,58 @@ class ControllerBase(FlexNode):
         """An input came: ``answer()`` handles it now, or once the reference is known."""
         self.last_rx = time.monotonic()
         self.n_in += 1
-        if self.reference.q_ref_rad is None and not self.realtime:
-            if self.pending is None:
-                self.pending_deadline = time.monotonic() + self.cfg.reference_timeout_s
-            self.pending = answer  # answer the newest input once the reference is known
-            return
-        answer()
+        self.controller_step.offer(answer, self.reference.q_ref_rad is not None, self._now_ns())
 
     def _on_timer(self) -> None:
         self._take_updates()
-        if self.pending is not None and time.monotonic() > self.pending_deadline:
-            answer, self.pending = self.pending, None
-            self.get_logger().warning("no reference received: sending the safe command")
-            answer()
+        if self.controller_step.pending is not None and self.controller_step.poll(
+                self._now_ns()):
+            self.get_logger().warning("no reference received: sent the safe command")
 
     def _take_updates(self) -> None:
         upd = self.node_params.take_update()
         if upd is not None:
             self.cfg = upd
+            step = self.controller_step
+            step.stale_after_s = upd.stale_after_s
+            step.safe_command = upd.safe_command
+            step.reference_timeout_s = upd.reference_timeout_s
 
-    def _publish(self, stamp: int, tau: float) -> None:
-        self.pub_cmd.publish(self.cmd_codec.encode(stamp, None, None, [tau]))
+    def _send(self, command) -> None:
+        """Publish ``command`` (:class:`~flexmpc_ros.sim.loop.Command`), then hand it to the
+        composed observer."""
+        self.pub_cmd.publish(self.cmd_codec.encode(command.stamp_ns, None, None,
+                                                   [command.tau_nm]))
         if self._command_sink is not None:
-            self._command_sink(stamp, tau)
-        self.last_cmd = tau
+            self._command_sink(command.stamp_ns, command.tau_nm)
         self.n_cmd += 1
         self.rate.tick()
 
-    def _send_safe(self, stamp: int) -> None:
-        tau = 0.0 if self.cfg.safe_command == "zero" else self.last_cmd
-        self.n_safe += 1
-        self.safe_sent = True
-        self._publish(stamp, tau)
-
-    _last_input_ns: int | None = None
-    n_resumes: int = 0
-
-    def _is_stale(self, stamp: int) -> bool:
-        return self.realtime and (wall_ns() - stamp) * 1e-9 > self.cfg.stale_after_s
+    def _send_invalid(self, stamp: int) -> None:
+        """An input that decoded but is not what this node takes: the safe command."""
+        self.n_invalid += 1
+        self._send(self.controller_step.safe(stamp, "invalid"))
 
     def _base_status(self) -> tuple[dict, tuple[int, str] | None]:
         st = self.step_time.stats(1e6)
+        step = self.controller_step
         values = {
             "mode": self.cfg.mode,
             "inputs": self.n_in,
             "commands": self.n_cmd,
             "rate_hz": self.rate.rate_hz(),
             "invalid_inputs": self.n_invalid,
-            "stale_inputs": self.n_stale,
-            "safe_commands": self.n_safe,
-            "resumes_after_gap": self.n_resumes,
-            "no_reference": self.n_no_reference,
+            "stale_inputs": step.n_stale,
+            "safe_commands": step.n_safe,
+            "resumes_after_gap": step.n_resumes,
+            "no_reference": step.n_no_reference,
             "has_reference": self.reference.q_ref_rad is not None,
             "q_ref_rad": math.nan if self.reference.q_ref_rad is None else self.reference.q_ref_rad,
             "refused_references": self.reference.n_refused,
             "step_median_us": st["median"],
             "step_p99_us": st["p99"],
             "step_max_us": st["max"],
-            "last_command_nm": self.last_cmd,
+            "last_command_nm": step.last_command_nm,
         }
         age, any_rx = self.input_age_s(self.last_rx)
         values["input_age_s"] = age if any_rx else math.nan
@@ -227,11 +206,9 @@ class ControllerBase(FlexNode):
             since = "" if any_rx else " (none since the start)"
             return values, (WARN, f"stale input: no {self.input_topic} for {age:.2f} s{since}")
         now = {k: values[k] for k in ("invalid_inputs", "stale_inputs", "safe_commands")}
-        news = {k: v - self._last_report.get(k, 0) for k, v in now.items()}
-        self._last_report = now
-        if any(v > 0 for v in news.values()):
-            parts = [f"{v} {k.replace('_', ' ')}" for k, v in news.items() if v > 0]
-            return values, (WARN, "since last report: " + ", ".join(parts))
+        news = self._counters.news(now)
+        if news is not None:
+            return values, (WARN, news)
         if self.reference.q_ref_rad is None:
             return values, (WARN if self.n_in else OK, "waiting for the reference")
         return values, None
@@ -252,8 +229,7 @@ class MpcNode(ControllerBase):
 
         self.node_params = ConfigParameters(
             self, ControllerNodeConfig, read_only=("mode", "diagnostics_period_s"))
-        self.scenario_params = ScenarioParameters(
-            self, "mpc", NODE_SCALARS["controller"], model=True, observer=True, mpc=True)
+        self.scenario_params = ScenarioParameters.for_node(self, "controller", "mpc")
         self.cfg = self.node_params.config
         self.realtime = self.cfg.mode == "realtime"
         self.scenario = self.scenario_params.scenario
@@ -264,8 +240,8 @@ class MpcNode(ControllerBase):
         self.n_elastic = nominal.ndof - 1
         self.nx = blocks.observer.nstates
         self.est_codec = JointStateCodec(self.est_names)
-        self._setup_common(T.STATE_ESTIMATE, local_input, command_sink)
-        self.n_plant_torque_plans = 0         # plans from the torque the plant reports
+        self.controller_step = MpcStep(self.mpc, **self._step_options())
+        self._setup_common(topics.STATE_ESTIMATE, local_input, command_sink)
         self.status_counts: Counter[str] = Counter()
         self.iterations = Samples(5000)
         self.solve_time = Samples(5000)
@@ -309,52 +285,24 @@ class MpcNode(ControllerBase):
             self._take_updates()
             self.n_invalid += 1
             return  # no stamp to answer
-        stamp = m.stamp_ns
         if (m.names != self.est_names or m.position.shape[0] != len(self.est_names)
                 or m.velocity.shape[0] != len(self.est_names)):
             self._take_updates()
-            self.n_invalid += 1
-            return self._send_safe(stamp)
+            return self._send_invalid(m.stamp_ns)
         x = state_from_estimate(m.position, m.velocity, self.n_elastic)
         tau_plant = float(m.effort[0]) if m.effort.shape[0] else math.nan
-        return self._answer(stamp, x, tau_plant)
+        return self._answer(m.stamp_ns, x, tau_plant)
 
     def _answer(self, stamp: int, x, tau_plant: float) -> None:
         """Answer the estimate ``x`` stamped ``stamp`` (see the module docstring)."""
         self._take_updates()
-        if self._is_stale(stamp):
-            self.n_stale += 1
-            return self._send_safe(stamp)
-        q_ref = self.reference.q_ref_rad
-        if q_ref is None:
-            self.n_no_reference += 1
-            return self._send_safe(stamp)
         t0 = time.perf_counter()
-        u_prev = self.last_cmd if self.safe_sent else None
-        first_range = None
-        now = wall_ns()
-        if self.realtime:
-            # the torque in force at the plant when it measured (relayed by the observer), and
-            # our last command, which may still be applied before this answer: the next torque
-            # must be within dtau_max of both. After a gap only the plant's torque counts (our
-            # last command is too old to be applied); none reported: the watchdog's zero
-            gap = (self._last_input_ns is not None
-                   and (now - self._last_input_ns) * 1e-9 > self.cfg.stale_after_s)
-            dmax = self.mpc.config.dtau_max_nm
-            if math.isfinite(tau_plant):
-                u_prev = tau_plant
-                if abs(tau_plant - self.last_cmd) > 1e-9:
-                    self.n_plant_torque_plans += 1
-                    if not gap and abs(tau_plant - self.last_cmd) <= 2 * dmax:
-                        lo, hi = sorted((tau_plant, self.last_cmd))
-                        first_range = (hi - dmax, lo + dmax)
-            elif gap:
-                u_prev = 0.0
-            self.n_resumes += int(gap)
-            self._last_input_ns = now
-        res = self.mpc.step(x, q_ref, u_prev, first_range)
-        self.safe_sent = False
-        self._publish(stamp, res.tau_nm)
+        cmd = self.controller_step.answer(stamp, x, self.reference.q_ref_rad, tau_plant,
+                                          self._now_ns())
+        self._send(cmd)
+        res = cmd.mpc
+        if res is None:                      # the safe command
+            return None
         self.step_time.add(time.perf_counter() - t0)
         self.iterations.add(res.iterations)
         self.solve_time.add(res.solve_time_s)
@@ -378,7 +326,7 @@ class MpcNode(ControllerBase):
             "qp_solve_time_median_us": stime["median"],
             "qp_solve_time_p99_us": stime["p99"],
             "qp_solve_time_max_us": stime["max"],
-            "plans_from_plant_torque": self.n_plant_torque_plans,
+            "plans_from_plant_torque": self.controller_step.n_plant_torque_plans,
             "fallbacks": self.mpc.n_fallbacks,
             "consecutive_failures": self.mpc.consecutive_failures,
             "invalid_estimates": self.mpc.n_invalid_inputs,

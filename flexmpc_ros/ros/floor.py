@@ -1,7 +1,7 @@
 """The middleware's floor: a bare two-process rclpy relay at 1 kHz.
 
 What one 1 kHz hop costs on this machine with nothing of ours in it, measured the way the
-graph runs: the same executor (``EventsExecutor``, via :func:`~flexmpc_ros.ros.common.run_node`),
+graph runs: the same executor (``EventsExecutor``, via :func:`~flexmpc_ros.ros.node.run_node`),
 pre-serialized JointState bytes of the measurement's size, the QoS of the measurement topic,
 the launcher's environment (leased domain, localhost discovery, the Fast DDS profile).
 
@@ -33,7 +33,7 @@ def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    from .common import FlexNode, wall_ns
+    from .node import FlexNode, wall_ns
 
     # the control path's QoS: reliable writers; readers as ``reliability`` says
     pub_profile = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
@@ -86,7 +86,7 @@ def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m flexmpc_ros.ros.floor ROLE DURATION_S WARMUP_S RELIABILITY DEPTH``."""
-    from .common import run_node
+    from .node import run_node
 
     argv = sys.argv[1:] if argv is None else argv
     role, duration_s, warmup_s, reliability, depth = argv[:5]
@@ -106,7 +106,7 @@ def measure_floor(duration_s: float = 5.0, *, reliability: str = "reliable", dep
     """
     import subprocess
 
-    from .launcher import child_env, lease_domain
+    from .launch import child_env, lease_domain
     from .procstat import CpuMeter
 
     with lease_domain() as lease:

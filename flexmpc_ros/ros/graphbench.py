@@ -4,7 +4,7 @@
 
 1. the floor (:func:`flexmpc_ros.ros.floor.measure_floor`): a bare two-process rclpy relay at
    1 kHz on the transport and QoS of the realtime control path;
-2. the realtime MPC graph (:func:`flexmpc_ros.ros.launcher.run_graph`) for ``duration_s``,
+2. the realtime MPC graph (:func:`flexmpc_ros.ros.launch.run_graph`) for ``duration_s``,
    optionally with ``load`` busy processes at normal priority beside it (one per core: what a
    robot computer running other work looks like);
 3. a short lockstep MPC run, for its plant steps per wall second.
@@ -77,7 +77,7 @@ def graph_budget(duration_s: float = 10.0, load: int = 0, floor_s: float = 5.0,
     from ..recording.reader import read_run
     from ..sim.closedloop import Scenario
     from .floor import measure_floor
-    from .launcher import run_graph
+    from .launch import run_graph
 
     out: dict = {"load_processes": load, "layout": layout, "rt_priority": rt_priority}
     log(f"middleware floor: two-process relay at 1 kHz for {floor_s:g} s ...")

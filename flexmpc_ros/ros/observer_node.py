@@ -10,6 +10,9 @@ reset to rest at q0). For every measurement ``y_k`` it steps
 - publishes ``/flexmpc/state_estimate`` (:func:`flexmpc_ros.recording.content.state_estimate`)
   and ``/diagnostics``.
 
+The timing rules below are those of :class:`~flexmpc_ros.sim.loop.ObserverStep`, which this
+node calls with each decoded message (and publishes what it emits).
+
 Input of the prediction: the command that answered the measurement ``1 + input_delay_steps``
 before this one (the first measurement predicts with zero torque). In ``lockstep`` the plant
 applies each command in its own period (``input_delay_steps = 0``); if the command has not
@@ -35,32 +38,21 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
 from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import JointState
 
-from ..recording import content
-from ..recording import topics as T
-from . import common
+from ..config import validate_fields
+from ..recording import content, topics
+from ..sim.loop import ObserverStep
 from .codec import CdrError, JointStateCodec
-from .common import (
-    MODES,
-    OK,
-    WARN,
-    Diagnostics,
-    FlexNode,
-    RateMeter,
-    Samples,
-    endpoint_counts,
-    pub_qos,
-    qos,
-    run_node,
-    wall_ns,
-)
-from .params import NODE_SCALARS, ConfigParameters, ScenarioParameters
+from .diagnostics import OK, WARN, CounterReport, Diagnostics, endpoint_counts
+from .node import MODES, FlexNode, run_node, wall_ns
+from .params import ConfigParameters, ScenarioParameters
+from .qos import QOS_OVERRIDES, pub_qos, qos
+from .statistics import RateMeter, Samples
 
 
 @dataclass(frozen=True)
@@ -69,7 +61,7 @@ class ObserverNodeConfig:
 
     mode: str = field(default="lockstep", metadata={
         "doc": "lockstep (wait for the command of the previous period) or realtime",
-        "unit": ""})
+        "unit": "", "choices": MODES})
     input_delay_steps: int = field(default=0, metadata={
         "doc": "periods between a measurement and the period its command is applied in "
         "(0 lockstep, 1 realtime)", "unit": "steps", "min": 0, "max": 1})
@@ -89,15 +81,7 @@ class ObserverNodeConfig:
         "restart) begins where the plant is", "unit": ""})
 
     def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"ObserverNodeConfig.mode must be one of {MODES}, got {self.mode!r}")
-        for n in ("sync_timeout_s", "stale_after_s", "diagnostics_period_s"):
-            v = getattr(self, n)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"ObserverNodeConfig.{n} must be a positive number, got {v!r}")
-        if self.input_delay_steps not in (0, 1):
-            raise ValueError("ObserverNodeConfig.input_delay_steps must be 0 or 1, got "
-                             f"{self.input_delay_steps}")
+        validate_fields(self)
 
 
 class ObserverNode(FlexNode):
@@ -122,66 +106,70 @@ class ObserverNode(FlexNode):
 
         self.node_params = ConfigParameters(
             self, ObserverNodeConfig, read_only=("mode", "diagnostics_period_s"))
-        self.scenario_params = ScenarioParameters(
-            self, "mpc", NODE_SCALARS["observer"], model=True, observer=True)
+        self.scenario_params = ScenarioParameters.for_node(self, "observer", "mpc")
         self.cfg = self.node_params.config
         self.realtime = self.cfg.mode == "realtime"
         scenario = self.scenario_params.scenario
         blocks = build_blocks(scenario, with_plant=False)
         self.observer = blocks.observer
-        self._x0 = np.array(self.observer.x_hat)            # the prior: rest at q0
-        self._i_q = blocks.model_sys.state_index("q")
+        self.observer_step = ObserverStep(
+            self.observer, realtime=self.realtime, q_index=blocks.model_sys.state_index("q"),
+            emit=self._publish)
+        self._configure(self.cfg)
         self._rows = [0, scenario.measured_index]      # of the plant's measurement
-        self.acquired_q: float | None = None
         self.nominal = ErlsModel(scenario.model)
         self.est_layout = content.StateEstimateLayout(self.nominal, self.observer)
         self.est_names = self.est_layout.names
-        self.meas_codec = JointStateCodec(T.MEASUREMENT_NAMES)
-        self.cmd_codec = JointStateCodec(T.COMMAND_NAMES)
+        self.meas_codec = JointStateCodec(topics.MEASUREMENT_NAMES)
+        self.cmd_codec = JointStateCodec(topics.COMMAND_NAMES)
         self.est_codec = JointStateCodec(self.est_names)
 
-        qo = common.QOS_OVERRIDES()
+        qo = QOS_OVERRIDES()
         self.pub_est = self.create_publisher(
-            JointState, T.node_topic(T.STATE_ESTIMATE), pub_qos(T.STATE_ESTIMATE),
-            qos_overriding_options=qo)
+            JointState, topics.node_topic(topics.STATE_ESTIMATE),
+            pub_qos(topics.STATE_ESTIMATE), qos_overriding_options=qo)
         self.sub_meas = self.create_subscription(
-            JointState, T.node_topic(T.MEASUREMENT), self._on_measurement,
-            qos(T.MEASUREMENT, mode=self.cfg.mode, control_reader=True), raw=True,
+            JointState, topics.node_topic(topics.MEASUREMENT), self._on_measurement,
+            qos(topics.MEASUREMENT, mode=self.cfg.mode, control_reader=True), raw=True,
             qos_overriding_options=qo)
         self.sub_cmd = None if local_commands else self.create_subscription(
-            JointState, T.node_topic(T.TORQUE_COMMAND), self.take_command,
-            qos(T.TORQUE_COMMAND, mode=self.cfg.mode, control_reader=True), raw=True,
+            JointState, topics.node_topic(topics.TORQUE_COMMAND), self.take_command,
+            qos(topics.TORQUE_COMMAND, mode=self.cfg.mode, control_reader=True), raw=True,
             qos_overriding_options=qo)
 
-        self.commands: OrderedDict[int, float] = OrderedDict()
-        self.stamps: deque[int] = deque(maxlen=4)   # stamps of the processed measurements
-        self.u_prev = 0.0
-        self.pending: tuple[int, np.ndarray | None, float] | None = None
-        self.pending_deadline = 0.0
         self.last_rx = None
-        self.n_meas = 0
-        self.n_invalid = 0
-        self.n_stale = 0
-        self.n_dropped = 0
         self.n_refused = 0                  # not decodable, wrong names or sizes: no step
-        self._effort = np.zeros(len(self.est_names))  # [torque in force at the plant, 0 ...]
-        self.n_sync_wait = 0
-        self.n_sync_miss = 0
         self.n_bad_commands = 0
+        self._effort = np.zeros(len(self.est_names))  # [torque in force at the plant, 0 ...]
+        self._t_step = 0.0                  # perf_counter at the input being stepped
+        self._acquired_logged = False
         self.rate = RateMeter()
         self.step_time = Samples(2000)
-        self._last_report: dict[str, int] = {}
-        subs = {T.MEASUREMENT: self.sub_meas}
+        self._counters = CounterReport()
+        subs = {topics.MEASUREMENT: self.sub_meas}
         if self.sub_cmd is not None:
-            subs[T.TORQUE_COMMAND] = self.sub_cmd
+            subs[topics.TORQUE_COMMAND] = self.sub_cmd
         self.diagnostics = Diagnostics(
             self, self._status, self.cfg.diagnostics_period_s,
-            endpoint_counts({T.STATE_ESTIMATE: self.pub_est}, subs))
+            endpoint_counts({topics.STATE_ESTIMATE: self.pub_est}, subs))
         self._timer = self.create_timer(0.01, self._on_timer,
                                         clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f"{self.cfg.mode} observer, {self.observer.nstates} states, period "
             f"{scenario.control_dt_s * 1e3:g} ms")
+
+    def _configure(self, cfg: ObserverNodeConfig) -> None:
+        """Apply the node's operation parameters to its observer step."""
+        step = self.observer_step
+        step.input_delay_steps = cfg.input_delay_steps
+        step.sync_timeout_s = cfg.sync_timeout_s
+        step.stale_after_s = cfg.stale_after_s
+        step.acquire = cfg.acquire
+
+    def _now_ns(self) -> int:
+        """The time of arrival: the stamps' clock in realtime; lockstep only measures the
+        sync deadline with it."""
+        return wall_ns() if self.realtime else time.monotonic_ns()
 
     # ------------------------------------------------------------------ inputs
     def take_command(self, data: bytes) -> None:
@@ -191,7 +179,7 @@ class ObserverNode(FlexNode):
         except CdrError:
             self.n_bad_commands += 1
             return
-        if m.names != T.COMMAND_NAMES or m.effort.shape[0] != 1:
+        if m.names != topics.COMMAND_NAMES or m.effort.shape[0] != 1:
             self.n_bad_commands += 1
             return
         self.note_command(m.stamp_ns, float(m.effort[0]))
@@ -199,15 +187,10 @@ class ObserverNode(FlexNode):
     def note_command(self, stamp: int, tau: float) -> None:
         """The torque ``tau`` commanded for the measurement stamped ``stamp`` (from the topic,
         or handed over by the controller composed with this node)."""
-        if not math.isfinite(tau):
+        if self.observer_step.pending is not None:
+            self._t_step = time.perf_counter()      # the command may release a measurement
+        if not self.observer_step.note_command(stamp, tau):
             self.n_bad_commands += 1
-            return
-        self.commands[stamp] = tau
-        while len(self.commands) > 64:
-            self.commands.popitem(last=False)
-        if self.pending is not None and self._needed_stamp() == stamp:
-            self.pending, pending = None, self.pending
-            self._process(*pending)
 
     def _on_measurement(self, data: bytes) -> None:
         try:
@@ -215,107 +198,66 @@ class ObserverNode(FlexNode):
         except CdrError:
             self.n_refused += 1
             return  # no stamp to answer with
-        if m.names != T.MEASUREMENT_NAMES or m.position.shape[0] != len(T.MEASUREMENT_NAMES):
+        if (m.names != topics.MEASUREMENT_NAMES
+                or m.position.shape[0] != len(topics.MEASUREMENT_NAMES)):
             self.n_refused += 1
             return
         self.last_rx = time.monotonic()
-        stamp = m.stamp_ns
-        last = self.pending[0] if self.pending is not None else (
-            self.stamps[-1] if self.stamps else None)
-        if last is not None and stamp <= last:
-            self.n_dropped += 1
-            return
         y = np.array(m.position[self._rows], dtype=float)    # [q, the vibration output used]
-        tau = float(m.effort[0]) if m.effort.shape[0] == len(T.MEASUREMENT_NAMES) else math.nan
-        if self.realtime and (wall_ns() - stamp) * 1e-9 > self.cfg.stale_after_s:
-            self.n_stale += 1
-            y = None
-        if self.pending is not None:  # a newer measurement: stop waiting for the old one
-            self.n_sync_miss += 1
-            self.pending, pending = None, self.pending
-            self._process(*pending)
-        need = self._needed_stamp()
-        if not self.realtime and need is not None and need not in self.commands:
-            self.n_sync_wait += 1
-            self.pending = (stamp, y, tau)
-            self.pending_deadline = time.monotonic() + self.cfg.sync_timeout_s
-            return
-        self._process(stamp, y, tau)
-
-    def _needed_stamp(self) -> int | None:
-        """Stamp of the command held over the period before the next measurement."""
-        d = self.cfg.input_delay_steps
-        if len(self.stamps) < 1 + d:
-            return None
-        return self.stamps[-1 - d]
+        tau = (float(m.effort[0]) if m.effort.shape[0] == len(topics.MEASUREMENT_NAMES)
+               else math.nan)
+        self._t_step = time.perf_counter()
+        self.observer_step.measurement(m.stamp_ns, y, tau, self._now_ns())
 
     def _on_timer(self) -> None:
         upd = self.node_params.take_update()
         if upd is not None:
             self.cfg = upd
-        if self.pending is not None and time.monotonic() > self.pending_deadline:
-            self.n_sync_miss += 1
-            self.pending, pending = None, self.pending
-            self.get_logger().warning(
-                f"no command stamped {self._needed_stamp()} ns within "
-                f"{self.cfg.sync_timeout_s:g} s: predicting with the newest one")
-            self._process(*pending)
-
-    # ------------------------------------------------------------------ step
-    def _process(self, stamp: int, y: np.ndarray | None, tau_plant: float = math.nan) -> None:
-        """One observer step on the measurement stamped ``stamp`` (``y`` None: predict only);
-        publish the estimate with ``tau_plant`` (the torque in force at the plant when it
-        measured) as the effort of its first joint."""
-        need = self._needed_stamp()
+            self._configure(upd)
+        if self.observer_step.pending is None:
+            return
+        self._t_step = time.perf_counter()
+        need = self.observer_step.poll(self._now_ns())
         if need is not None:
-            u = self.commands.get(need)
-            if u is None:  # not there: the newest command known before it, else the last one
-                older = [s for s in self.commands if s <= need]
-                u = self.commands[older[-1]] if older else self.u_prev
-            self.u_prev = u
-        t0 = time.perf_counter()
-        if (self.realtime and self.cfg.acquire and self.acquired_q is None and y is not None
-                and np.all(np.isfinite(y))):
-            # start where the plant is: at rest at the measured crank angle (the encoder reads
-            # q + uA; uA is zero at rest), then the first step corrects that prior
-            x0 = self._x0.copy()
-            x0[self._i_q] = float(y[0])
-            self.observer.reset(x0)
-            self.acquired_q = float(y[0])
-            self.get_logger().info(f"estimate acquired at q = {self.acquired_q:.6g} rad")
-        if y is None:
-            self.n_invalid += 1
-            self.observer.step_predict_only(self.u_prev)
-        else:
-            self.observer.step(y, self.u_prev)
-            if self.observer.last_step_predict_only:
-                self.n_invalid += 1
-        x_hat = self.observer.x_hat
+            self.get_logger().warning(
+                f"no command stamped {need} ns within {self.cfg.sync_timeout_s:g} s: "
+                "predicting with the newest one")
+
+    # ------------------------------------------------------------------ output
+    def _publish(self, est) -> None:
+        """Publish the estimate ``est`` (:class:`~flexmpc_ros.sim.loop.Estimate`) with the
+        torque in force at the plant as the effort of its first joint; composed, the
+        controller gets it first."""
+        acquired = self.observer_step.acquired_q_rad
+        if acquired is not None and not self._acquired_logged:
+            self._acquired_logged = True
+            self.get_logger().info(f"estimate acquired at q = {acquired:.6g} rad")
         if self._sink is not None:
-            self._sink(stamp, x_hat, tau_plant)    # the controller answers first, then the topic
-        pos, vel = self.est_layout.arrays(x_hat)
-        self._effort[0] = tau_plant
-        self.pub_est.publish(self.est_codec.encode(stamp, pos, vel, self._effort))
-        self.step_time.add(time.perf_counter() - t0)
-        self.stamps.append(stamp)
-        self.n_meas += 1
+            self._sink(est.stamp_ns, est.x_hat, est.tau_plant_nm)
+        pos, vel = self.est_layout.arrays(est.x_hat)
+        self._effort[0] = est.tau_plant_nm
+        self.pub_est.publish(self.est_codec.encode(est.stamp_ns, pos, vel, self._effort))
+        now = time.perf_counter()
+        self.step_time.add(now - self._t_step)     # since the input, or the last estimate
+        self._t_step = now
         self.rate.tick()
 
     # ------------------------------------------------------------------ diagnostics
     def _status(self):
         st = self.step_time.stats(1e6)
+        step = self.observer_step
         values = {
             "mode": self.cfg.mode,
-            "estimates": self.n_meas,
-            "acquired_q_rad": math.nan if self.acquired_q is None else self.acquired_q,
+            "estimates": step.n_estimates,
+            "acquired_q_rad": math.nan if step.acquired_q_rad is None else step.acquired_q_rad,
             "rate_hz": self.rate.rate_hz(),
             "predict_only": self.observer.n_predict_only,
-            "invalid_measurements": self.n_invalid,
-            "stale_measurements": self.n_stale,
-            "dropped_out_of_order": self.n_dropped,
+            "invalid_measurements": step.n_invalid,
+            "stale_measurements": step.n_stale,
+            "dropped_out_of_order": step.n_dropped,
             "refused_measurements": self.n_refused,
-            "sync_waits": self.n_sync_wait,
-            "sync_misses": self.n_sync_miss,
+            "sync_waits": step.n_sync_wait,
+            "sync_misses": step.n_sync_miss,
             "invalid_commands": self.n_bad_commands,
             "step_median_us": st["median"],
             "step_p99_us": st["p99"],
@@ -330,12 +272,10 @@ class ObserverNode(FlexNode):
         now = {k: values[k] for k in ("invalid_measurements", "stale_measurements",
                                       "refused_measurements", "dropped_out_of_order",
                                       "sync_misses", "invalid_commands")}
-        news = {k: v - self._last_report.get(k, 0) for k, v in now.items()}
-        self._last_report = now
-        if any(v > 0 for v in news.values()):
-            parts = [f"{v} {k.replace('_', ' ')}" for k, v in news.items() if v > 0]
-            return WARN, "since last report: " + ", ".join(parts), values
-        if not self.n_meas:
+        news = self._counters.news(now)
+        if news is not None:
+            return WARN, news, values
+        if not step.n_estimates:
             return OK, "waiting for measurements", values
         return OK, "estimating", values
 

@@ -36,7 +36,8 @@ from rcl_interfaces.msg import (
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from ..params import field_default, field_kinds, value_kind  # noqa: F401 (P.field_kinds)
+from ..config import field_default, field_kinds, value_kind  # noqa: F401 (launch.params_cli)
+from ..params import Perturbations, perturbations_of
 
 _INT64_MAX = 2**63 - 1
 _DOUBLE_MAX = sys.float_info.max
@@ -214,58 +215,6 @@ class ConfigParameters:
         return cfg
 
 
-def format_parameter_value(kind: str, text: str) -> str:
-    """A ``--ros-args -p name:=value`` value of the given kind from user text.
-
-    Float fields get a decimal point (``5`` -> ``5.0``) so that ROS parses them as double;
-    booleans are normalized to ``true``/``false``.
-
-    Raises
-    ------
-    ValueError
-        If ``text`` is not a value of that kind.
-    """
-    t = text.strip()
-    if kind == "bool":
-        low = t.lower()
-        if low in ("true", "1", "yes", "on"):
-            return "true"
-        if low in ("false", "0", "no", "off"):
-            return "false"
-        raise ValueError(f"expected true/false, got {text!r}")
-    if kind == "int":
-        try:
-            return str(int(t))
-        except ValueError:
-            raise ValueError(f"expected an integer, got {text!r}") from None
-    if kind == "float":
-        try:
-            v = float(t)
-        except ValueError:
-            raise ValueError(f"expected a number, got {text!r}") from None
-        if math.isnan(v):
-            return ".nan"
-        if math.isinf(v):
-            return ".inf" if v > 0 else "-.inf"
-        return repr(v)
-    if kind == "str":
-        return t
-    raise ValueError(f"unknown parameter kind {kind!r}")
-
-
-def ros_value_text(value) -> str:
-    """A Python value as ``-p name:=value`` text that ROS reads back as the same value/type."""
-    kind = value_kind(value)
-    if kind == "bool":
-        return "true" if value else "false"
-    if kind == "float":
-        return format_parameter_value("float", repr(value))
-    if kind == "str":
-        # quoted so that ROS keeps it a string even if it looks like a number or bool
-        return "'" + value.replace("'", "''") + "'"
-    return str(value)
-
-
 # ---------------------------------------------------------------------- the scenario
 #: Descriptions of the scalar fields of :class:`flexmpc_ros.sim.closedloop.Scenario` (which
 #: carries no field metadata), as ROS parameters.
@@ -292,50 +241,6 @@ SCENARIO_DOCS: dict[str, dict] = {
     "vibration_output": {"doc": "the vibration output the observer and the MPC use: u10_erls "
                          "(the paper's) or u10_chord (docs/model.md)", "unit": ""},
 }
-
-
-def _perturbations_class():
-    from ..params import PERTURBABLE
-
-    names = tuple(PERTURBABLE) + ("torque_gain",)
-
-    def post_init(self):
-        for n in names:
-            v = getattr(self, n)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
-                math.isfinite(v) and v > 0
-            ):
-                raise ValueError(f"Perturbations.{n} must be a positive factor, got {v!r}")
-
-    cls = dataclasses.make_dataclass(
-        "Perturbations",
-        [
-            (
-                n,
-                float,
-                dataclasses.field(default=1.0, metadata={
-                    "doc": f"factor on the true plant's {n} (the controllers keep the nominal "
-                    "model)" if n != "torque_gain" else "factor on the applied torque "
-                    "(actuator gain error)",
-                    "unit": "", "min": 1e-3, "max": 1e3}),
-            )
-            for n in names
-        ],
-        frozen=True,
-        namespace={"__post_init__": post_init,
-                   "__doc__": "Factors on the true plant's parameters (1: nominal)."},
-    )
-    cls.__module__ = __name__
-    return cls
-
-
-Perturbations = _perturbations_class()
-
-
-def perturbations_of(p) -> tuple[tuple[str, float], ...]:
-    """``Scenario.perturb`` from a :data:`Perturbations` (factors equal to 1 left out)."""
-    return tuple((f.name, float(getattr(p, f.name))) for f in dataclasses.fields(p)
-                 if getattr(p, f.name) != 1.0)
 
 
 class ScenarioParameters:
@@ -389,6 +294,15 @@ class ScenarioParameters:
         self.pid = ConfigParameters(node, PidConfig, "pid.",
                                     defaults=closedloop.default_pid_config()) if pid else None
         self.scenario = self.build()
+
+    @classmethod
+    def for_node(cls, node: Node, kind: str, controller: str) -> ScenarioParameters:
+        """The scenario parameters node ``kind`` declares, from :data:`NODE_SCALARS` and
+        :data:`NODE_GROUPS` (``kind``: ``"plant"``, ``"observer"``, ``"controller"``,
+        ``"pid"``)."""
+        groups = NODE_GROUPS[kind]
+        return cls(node, controller, NODE_SCALARS[kind],
+                   **{g: g in groups for g in ("model", "perturb", "observer", "mpc", "pid")})
 
     def build(self):
         """The Scenario of the current parameter values (``ValueError`` if inconsistent)."""

@@ -8,12 +8,14 @@ measurement's stamp. It sees only the measured crank angle, as in the paper.
 - subscribes ``/flexmpc/measurement`` and ``/flexmpc/reference`` (transient local);
 - publishes ``/flexmpc/torque_command`` and ``/diagnostics``.
 
-Bad input: a measurement with wrong names or sizes, or (``realtime``) older than
-``stale_after_s``, gets the safe command (zero or hold, ``safe_command``) and is counted; a
-non-finite angle makes the PID hold its output (its own guard, counted). Without a reference
-the input waits for it in ``lockstep`` (``reference_timeout_s``) and gets the safe command in
-``realtime``. Every ``pid.*`` parameter can change at run time (validated by building a new
-``PidConfig``, applied before the next step; the integrator and filter states are kept).
+The timing rules are those of :class:`~flexmpc_ros.sim.loop.PidStep` (the node decodes, calls
+it and publishes its command). Bad input: a measurement with wrong names or sizes, or
+(``realtime``) older than ``stale_after_s``, gets the safe command (zero or hold,
+``safe_command``) and is counted; a non-finite angle makes the PID hold its output (its own
+guard, counted). Without a reference the input waits for it in ``lockstep``
+(``reference_timeout_s``) and gets the safe command in ``realtime``. Every ``pid.*``
+parameter can change at run time (validated by building a new ``PidConfig``, applied before
+the next step; the integrator and filter states are kept).
 """
 from __future__ import annotations
 
@@ -21,11 +23,13 @@ import sys
 import time
 from dataclasses import replace
 
-from ..recording import topics as T
+from ..recording import topics
+from ..sim.loop import PidStep
 from .codec import CdrError, JointStateCodec
-from .common import OK, Diagnostics, run_node
 from .controller_node import ControllerBase, ControllerNodeConfig
-from .params import NODE_SCALARS, ConfigParameters, ScenarioParameters
+from .diagnostics import OK, Diagnostics
+from .node import run_node
+from .params import ConfigParameters, ScenarioParameters
 
 
 class PidNode(ControllerBase):
@@ -37,15 +41,15 @@ class PidNode(ControllerBase):
 
         self.node_params = ConfigParameters(
             self, ControllerNodeConfig, read_only=("mode", "diagnostics_period_s"))
-        self.scenario_params = ScenarioParameters(
-            self, "pid", NODE_SCALARS["pid"], model=False, pid=True)
+        self.scenario_params = ScenarioParameters.for_node(self, "pid", "pid")
         self.cfg = self.node_params.config
         self.realtime = self.cfg.mode == "realtime"
         self.scenario = self.scenario_params.scenario
         self.pid = build_blocks(self.scenario, with_plant=False).pid
         self.dt_s = float(self.scenario.control_dt_s)
-        self.meas_codec = JointStateCodec(T.MEASUREMENT_NAMES)
-        self._setup_common(T.MEASUREMENT)
+        self.controller_step = PidStep(self.pid, self.dt_s, **self._step_options())
+        self.meas_codec = JointStateCodec(topics.MEASUREMENT_NAMES)
+        self._setup_common(topics.MEASUREMENT)
         self.diagnostics = Diagnostics(self, self._status, self.cfg.diagnostics_period_s,
                                        self._endpoints())
         c = self.pid.config
@@ -66,21 +70,15 @@ class PidNode(ControllerBase):
         except CdrError:
             self.n_invalid += 1
             return
-        stamp = m.stamp_ns
-        if m.names != T.MEASUREMENT_NAMES or m.position.shape[0] != len(T.MEASUREMENT_NAMES):
-            self.n_invalid += 1
-            return self._send_safe(stamp)
-        if self._is_stale(stamp):
-            self.n_stale += 1
-            return self._send_safe(stamp)
-        q_ref = self.reference.q_ref_rad
-        if q_ref is None:
-            self.n_no_reference += 1
-            return self._send_safe(stamp)
+        if (m.names != topics.MEASUREMENT_NAMES
+                or m.position.shape[0] != len(topics.MEASUREMENT_NAMES)):
+            return self._send_invalid(m.stamp_ns)
         t0 = time.perf_counter()
-        tau = self.pid.step(q_ref, float(m.position[0]), self.dt_s)
-        self._publish(stamp, tau)
-        self.step_time.add(time.perf_counter() - t0)
+        cmd = self.controller_step.answer(m.stamp_ns, float(m.position[0]),
+                                          self.reference.q_ref_rad, self._now_ns())
+        self._send(cmd)
+        if cmd.safe is None:
+            self.step_time.add(time.perf_counter() - t0)
         return None
 
     def _status(self):

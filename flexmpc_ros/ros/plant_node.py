@@ -64,26 +64,14 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from ..recording import content
-from ..recording import topics as T
-from . import common
+from ..config import validate_fields
+from ..recording import content, topics
 from .codec import CDR_LE, CdrError, JointStateCodec, split_stamp
-from .common import (
-    ERROR,
-    MODES,
-    OK,
-    WARN,
-    Diagnostics,
-    FlexNode,
-    RateMeter,
-    Samples,
-    endpoint_counts,
-    pub_qos,
-    qos,
-    run_node,
-    wall_ns,
-)
-from .params import NODE_SCALARS, ConfigParameters, ScenarioParameters
+from .diagnostics import ERROR, OK, WARN, CounterReport, Diagnostics, endpoint_counts
+from .node import MODES, FlexNode, run_node, wall_ns
+from .params import ConfigParameters, ScenarioParameters
+from .qos import QOS_OVERRIDES, pub_qos, qos
+from .statistics import RateMeter, Samples
 
 START_MODES = ("auto", "trigger")
 MISSING_POLICIES = ("zero", "hold")
@@ -150,6 +138,7 @@ class PlantNodeConfig:
         "in realtime, where the step must fit the wall clock)", "unit": ""})
 
     def __post_init__(self):
+        validate_fields(self)
         _choice("PlantNodeConfig.mode", self.mode, MODES)
         _choice("PlantNodeConfig.integrator", self.integrator, ("auto", "accurate", "fast"))
         _choice("PlantNodeConfig.start", self.start, START_MODES)
@@ -172,8 +161,7 @@ class PlantNode(FlexNode):
         self.node_params = ConfigParameters(
             self, PlantNodeConfig,
             read_only=("mode", "start", "diagnostics_period_s", "integrator"))
-        self.scenario_params = ScenarioParameters(
-            self, "none", NODE_SCALARS["plant"], model=True, perturb=True)
+        self.scenario_params = ScenarioParameters.for_node(self, "plant", "none")
         cfg = self.node_params.config
         self.cfg = cfg
         self.scenario = self.scenario_params.scenario
@@ -190,27 +178,28 @@ class PlantNode(FlexNode):
         self.kc = self.scenario.ticks_per_control
         self.tau_max = float(self.scenario.tau_max_nm)
 
-        self.meas_codec = JointStateCodec(T.MEASUREMENT_NAMES)
+        self.meas_codec = JointStateCodec(topics.MEASUREMENT_NAMES)
         self.state_layout = content.PlantStateLayout(self.model)
         self.state_codec = JointStateCodec(self.state_layout.names)
-        self.cmd_codec = JointStateCodec(T.COMMAND_NAMES)
-        qo = common.QOS_OVERRIDES()
+        self.cmd_codec = JointStateCodec(topics.COMMAND_NAMES)
+        qo = QOS_OVERRIDES()
         md = cfg.mode
         self.pub_meas = self.create_publisher(
-            JointState, T.node_topic(T.MEASUREMENT), pub_qos(T.MEASUREMENT),
+            JointState, topics.node_topic(topics.MEASUREMENT), pub_qos(topics.MEASUREMENT),
             qos_overriding_options=qo)
         self.pub_state = self.create_publisher(
-            JointState, T.node_topic(T.PLANT_STATE), pub_qos(T.PLANT_STATE),
+            JointState, topics.node_topic(topics.PLANT_STATE), pub_qos(topics.PLANT_STATE),
             qos_overriding_options=qo)
-        self.pub_clock = self.create_publisher(Clock, T.node_topic(T.CLOCK), qos(T.CLOCK)) \
+        self.pub_clock = self.create_publisher(Clock, topics.node_topic(topics.CLOCK),
+                                               qos(topics.CLOCK)) \
             if not self.realtime else None
         self.sub_cmd = self.create_subscription(
-            JointState, T.node_topic(T.TORQUE_COMMAND), self._on_command,
-            qos(T.TORQUE_COMMAND, mode=md, control_reader=True),
+            JointState, topics.node_topic(topics.TORQUE_COMMAND), self._on_command,
+            qos(topics.TORQUE_COMMAND, mode=md, control_reader=True),
             raw=True, qos_overriding_options=qo)
-        pubs = {T.MEASUREMENT: self.pub_meas, T.PLANT_STATE: self.pub_state}
+        pubs = {topics.MEASUREMENT: self.pub_meas, topics.PLANT_STATE: self.pub_state}
         if self.pub_clock is not None:
-            pubs[T.CLOCK] = self.pub_clock
+            pubs[topics.CLOCK] = self.pub_clock
 
         # run state
         self.state = "waiting_start"
@@ -243,11 +232,11 @@ class PlantNode(FlexNode):
         self.watchdog_active = False
         self.latency = Samples(5000)
         self.rate = RateMeter()
-        self._last_report = {}
+        self._counters = CounterReport()
 
         self.diagnostics = Diagnostics(
             self, self._status, cfg.diagnostics_period_s,
-            endpoint_counts(pubs, {T.TORQUE_COMMAND: self.sub_cmd}),
+            endpoint_counts(pubs, {topics.TORQUE_COMMAND: self.sub_cmd}),
             stamp_ns=None if self.realtime else self._sim_now_ns)
         self._steady = RclClock(clock_type=ClockType.STEADY_TIME)
         self._watch_timer = self.create_timer(0.01, self._on_watch, clock=self._steady)
@@ -321,7 +310,7 @@ class PlantNode(FlexNode):
             m = self.cmd_codec.decode(data)
         except (CdrError, IndexError):
             return self._refuse("malformed")
-        if m.names != T.COMMAND_NAMES:
+        if m.names != topics.COMMAND_NAMES:
             return self._refuse("wrong_name")
         if m.effort.shape[0] != 1:
             return self._refuse("wrong_size")
@@ -509,10 +498,10 @@ class PlantNode(FlexNode):
         self.get_logger().info(self._summary())
         t0 = time.perf_counter()
         deadline = Duration(seconds=self.cfg.linger_s)
-        pubs = {T.MEASUREMENT: self.pub_meas, T.PLANT_STATE: self.pub_state}
+        pubs = {topics.MEASUREMENT: self.pub_meas, topics.PLANT_STATE: self.pub_state}
         not_acked = [t for t, pub in pubs.items() if not pub.wait_for_all_acked(deadline)]
         if not self.diagnostics.wait_delivered(self.cfg.linger_s):
-            not_acked.append(T.DIAGNOSTICS)
+            not_acked.append(topics.DIAGNOSTICS)
         self.get_logger().info(
             f"last messages acknowledged after {time.perf_counter() - t0:.3f} s" if not not_acked
             else f"not acknowledged within {self.cfg.linger_s:g} s on {not_acked}")
@@ -581,11 +570,9 @@ class PlantNode(FlexNode):
             return WARN, f"emulated sensor fault {self.cfg.sensor_fault}", values
         now = {k: values[k] for k in ("missed_commands", "late_commands")}
         now["refused"] = sum(self.counts.values())
-        news = {k: v - self._last_report.get(k, 0) for k, v in now.items()}
-        self._last_report = now
-        if any(v > 0 for v in news.values()):
-            parts = [f"{v} {k.replace('_', ' ')}" for k, v in news.items() if v > 0]
-            return WARN, "since last report: " + ", ".join(parts), values
+        news = self._counters.news(now)
+        if news is not None:
+            return WARN, news, values
         if self.state == "waiting_start":
             return OK, f"waiting for start ({self.cfg.start})", values
         return OK, self.state, values

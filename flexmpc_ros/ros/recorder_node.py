@@ -45,13 +45,16 @@ from dataclasses import dataclass, field
 
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.exceptions import InvalidHandle
 
-from ..recording import topics as T
+from ..config import validate_fields
+from ..recording import topics
 from ..recording.bag import TOPIC_NAMES_METADATA_NAME, BagWriter
 from ..recording.topics import TOPIC_TYPES, default_qos
-from . import common
-from .common import ERROR, OK, WARN, Diagnostics, FlexNode, qos, run_node, with_message_info
+from .diagnostics import ERROR, OK, WARN, Diagnostics, endpoint_counts
+from .node import EXIT_START_FAILURE, FlexNode, run_node, with_message_info
 from .params import ConfigParameters
+from .qos import qos
 
 
 def _msg_class(type_name: str):
@@ -59,7 +62,8 @@ def _msg_class(type_name: str):
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
-    classes = {T.JOINT_STATE: JointState, T.DIAGNOSTIC_ARRAY: DiagnosticArray, T.CLOCK_TYPE: Clock}
+    classes = {topics.JOINT_STATE: JointState, topics.DIAGNOSTIC_ARRAY: DiagnosticArray,
+               topics.CLOCK_TYPE: Clock}
     return classes[type_name]
 
 
@@ -119,6 +123,7 @@ class RecorderConfig:
     )
 
     def __post_init__(self):
+        validate_fields(self)
         if not isinstance(self.path, str) or not self.path:
             raise ValueError(f"RecorderConfig.path must be a file name, got {self.path!r}")
         for t in self.topic_list:
@@ -176,6 +181,7 @@ class RecorderNode(FlexNode):
                              time_base="simulated" if self.sim_time else "wall")
         self.counts: dict[str, int] = {}
         self.lost = 0
+        self.swept = 0                  # taken by sweep(): no executor event was left for them
         self.bad_stamps = 0
         self.no_source_time = 0
         self.write_error: str | None = None
@@ -183,7 +189,8 @@ class RecorderNode(FlexNode):
         self._last_msg = time.monotonic()
         self._stop_at: float | None = None
         #: the name of each topic on the graph (namespace and remaps applied)
-        self.recorded_as = {t: self.resolve_topic_name(T.node_topic(t)) for t in cfg.topic_list}
+        self.recorded_as = {t: self.resolve_topic_name(topics.node_topic(t))
+                            for t in cfg.topic_list}
         self.live = None
         try:
             if cfg.run_metadata:
@@ -206,7 +213,7 @@ class RecorderNode(FlexNode):
             self.counts[topic] = 0
             events = SubscriptionEventCallbacks(message_lost=self._on_lost)
             self._subs[topic] = self.create_subscription(
-                _msg_class(TOPIC_TYPES[topic]), T.node_topic(topic),
+                _msg_class(TOPIC_TYPES[topic]), topics.node_topic(topic),
                 with_message_info(self._callback(topic)),
                 qos(topic, depth=cfg.depth), raw=True, event_callbacks=events,
             )
@@ -217,7 +224,7 @@ class RecorderNode(FlexNode):
         self._flush_period = cfg.flush_period_s
         self.diagnostics = Diagnostics(
             self, self._status, cfg.diagnostics_period_s,
-            common.endpoint_counts({}, self._subs),
+            endpoint_counts({}, self._subs),
         )
         self.get_logger().info(f"recording {len(self._subs)} topics to {cfg.path}")
         if self.live is not None:
@@ -232,7 +239,7 @@ class RecorderNode(FlexNode):
         wall_ns = time.time_ns
         bag = self.bag
         counts = self.counts
-        data_topic = topic != T.DIAGNOSTICS  # the quiet check after a stop ignores statuses
+        data_topic = topic != topics.DIAGNOSTICS  # the quiet check after a stop ignores statuses
         name = self.recorded_as[topic]
         live = self.live.sender(name) if self.live is not None else None
 
@@ -266,12 +273,36 @@ class RecorderNode(FlexNode):
 
         return on_message
 
+    def sweep(self) -> int:
+        """Take whatever the subscriptions still hold and record it; returns how many.
+
+        The executor takes one message per event the middleware signalled. A message whose
+        event was consumed by the take of another (a take racing the middleware's count) stays
+        in the reader's history with no event left to take it; the last messages of a run
+        would then never reach the file. Before the recorder calls the topics quiet it takes
+        until every subscription is empty.
+        """
+        n = 0
+        for sub in self._subs.values():
+            while True:
+                try:
+                    with sub.handle:
+                        got = sub.handle.take_message(sub.msg_type, sub.raw)
+                except InvalidHandle:
+                    break
+                if got is None:
+                    break
+                sub.callback(got[0], got[1])
+                n += 1
+        self.swept += n
+        return n
+
     def _on_lost(self, status) -> None:
         self.lost += int(status.total_count_change)
 
     def _fail(self, message: str) -> None:
         self.write_error = message
-        self.exit_code = common.EXIT_START_FAILURE
+        self.exit_code = EXIT_START_FAILURE
         print(f"recorder_node: {message}", file=sys.stderr, flush=True)
         self.get_logger().error(message)
         try:
@@ -305,7 +336,9 @@ class RecorderNode(FlexNode):
         if self._stop_at is not None:
             cfg = self.params.config
             now = time.monotonic()
-            if now - self._last_msg >= cfg.drain_s or now - self._stop_at >= cfg.max_drain_s:
+            if now - self._stop_at >= cfg.max_drain_s:
+                self.finished = True
+            elif now - self._last_msg >= cfg.drain_s and not self.sweep():
                 self.finished = True
 
     # ------------------------------------------------------------------ stop
@@ -318,6 +351,9 @@ class RecorderNode(FlexNode):
             self.finished = True
 
     def close(self) -> None:
+        if self.write_error is None and not self.bag.closed:
+            with contextlib.suppress(Exception):
+                self.sweep()
         if self.live is not None:
             self.live.close()
             self.live = None
@@ -325,7 +361,7 @@ class RecorderNode(FlexNode):
             try:
                 self.bag.close()
             except OSError as exc:
-                self.exit_code = common.EXIT_START_FAILURE
+                self.exit_code = EXIT_START_FAILURE
                 print(f"recorder_node: cannot finish {self.bag.path}: {exc}", file=sys.stderr)
         total = sum(self.counts.values())
         if self.write_error is None and self.exit_code == 0:
@@ -343,6 +379,7 @@ class RecorderNode(FlexNode):
         values = {
             "messages": total,
             "messages_lost": self.lost,
+            "messages_swept": self.swept,
             "rate_hz": (total - n0) / (now - t0) if now > t0 else 0.0,
             "bad_stamps": self.bad_stamps,
             "no_source_time": self.no_source_time,

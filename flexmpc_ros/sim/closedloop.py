@@ -1,7 +1,8 @@
 r"""The in-process closed loop: plant, observer and controller stepped as in the block diagram.
 
-The same objects run inside the ROS 2 nodes (:func:`build_blocks`). One control period k
-(length ``Ts = ticks_per_control * plant_dt_s``)::
+The same objects run inside the ROS 2 nodes (:func:`build_blocks`), stepped by the same
+control steps (:mod:`flexmpc_ros.sim.loop`). One control period k (length
+``Ts = ticks_per_control * plant_dt_s``)::
 
     y_k      = plant.measure()                      # [q, u10_erls, u10_chord] at t_k
     xhat     = observer.step(y_k[[0, v]], u_{k-1})  # MPC only; v: the vibration output used
@@ -13,16 +14,19 @@ plant periods) and its true state is logged every plant period.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
+from flexmpc_ros.config import preset
 from flexmpc_ros.control.mpc import MpcConfig, MpcController
 from flexmpc_ros.control.observer import KalmanObserver, ObserverConfig
 from flexmpc_ros.control.pid import PidConfig, PidController
 from flexmpc_ros.model.erls import VIBRATION_OUTPUTS, ErlsModel
 from flexmpc_ros.model.plant import PlantEmulator
 from flexmpc_ros.params import PERTURBABLE, ActuatorSensorConfig, PlantParams
+from flexmpc_ros.sim.loop import MpcStep, ObserverStep, PidStep
 from flexmpc_ros.sim.metrics import chord_metrics, compute_metrics
 
 CONTROLLERS = ("mpc", "pid", "none")
@@ -31,45 +35,26 @@ PLANT_DT_S = 1e-3
 
 
 def default_mpc_config(dt_s: float = 1e-3) -> MpcConfig:
-    """The MPC tuning for scenario S0 at control period ``dt_s``.
-
-    1 kHz: Hp 55, Hc 5, a terminal LQ cost on the state and the held torque, with the
-    deflection weight, the move weight and the tail's input weight tuned on the nonlinear
-    plant for the paper's u10_erls (a grid over w_u10, w_dtau and terminal_r on S0 and the
-    robustness cases: the paper's Table 2 row beaten with the fewest unstable cases).
-    100 Hz (any period of 5 ms or more): Hp 55 and Hc 5 *steps* (550 ms of prediction) with a
-    lighter move weight and a faster tail, tuned the same way.
-    """
-    if dt_s >= 5e-3:
-        return MpcConfig(hp=55, hc=5, w_u10=1e3, w_dtau=0.01, terminal_r=6.0)
-    return MpcConfig(hp=55, hc=5, w_u10=1.5e3, w_dtau=0.15, terminal_r=400.0)
+    """The MPC tuning for scenario S0 at control period ``dt_s``: the preset ``"s0_100hz"``
+    for periods of 5 ms or more, else ``"s0_1khz"`` (:attr:`MpcConfig.PRESETS`)."""
+    return preset(MpcConfig, "s0_100hz" if dt_s >= 5e-3 else "s0_1khz")
 
 
 def default_observer_config(dt_s: float = 1e-3) -> ObserverConfig:
-    """Observer tuning for the closed loop: the plain steady-state Kalman filter
-    (``convergence_radius=1``). A faster observer (radius 0.8, used by the observer study)
-    converges in ~15 ms but leaves the loop unstable under the paper's L1 and E mismatches.
-    """
-    return ObserverConfig(convergence_radius=1.0)
+    """Observer tuning for the closed loop: the preset ``"closed_loop"``, the plain
+    steady-state Kalman filter (:attr:`ObserverConfig.PRESETS`)."""
+    return preset(ObserverConfig, "closed_loop")
 
 
 def default_pid_config() -> PidConfig:
-    """PID tuned, as in the paper, to move the crank about as fast as the MPC."""
+    """PID tuned, as in the paper, to move the crank about as fast as the MPC (the defaults)."""
     return PidConfig()
 
 
 def realtime_pid_config() -> PidConfig:
-    """PID for a loop with one period of transport delay (the realtime ROS 2 graph, where the
-    plant applies a command from its next tick).
-
-    The default tuning has almost no margin at the third mode: with one period of delay the
-    linearized loop has an unstable pair at 134 Hz (spectral radius 1.053), and the realtime
-    plant was driven to a dead point within 0.34 s. This tuning keeps every closed-loop pole
-    inside the unit circle with zero or one period of delay (linear analysis at q0 = 0) and
-    keeps the rise time (137 ms against 134 ms), at the cost of damping: about 57 % overshoot
-    instead of 35 % (docs/design.md, "PID in realtime").
-    """
-    return PidConfig(kp=2.0, kd=0.1, tf_s=0.04)
+    """PID for a loop with one period of transport delay (the realtime ROS 2 graph): the
+    preset ``"realtime_delay"`` (:attr:`PidConfig.PRESETS`)."""
+    return preset(PidConfig, "realtime_delay")
 
 
 @dataclass(frozen=True)
@@ -282,26 +267,41 @@ class SimResult:
 
 
 class ControlLoop:
-    """One controller period at a time, for the in-process loop and the ROS nodes alike."""
+    """One controller period at a time in process: the control steps of :mod:`.loop`.
+
+    The observer predicts with the command of the previous period (no input delay) and the
+    controller answers every measurement (lockstep rules), the same steps the ROS 2 nodes run.
+    """
 
     def __init__(self, blocks: Blocks):
         self.blocks = blocks
+        sc = blocks.scenario
         self.u_prev = 0.0
         self.last_mpc = None
-        self._rows = [0, blocks.scenario.measured_index]
+        self._rows = [0, sc.measured_index]
+        self._k = 0                       # the period, as the stamp of its measurement
+        self.observer_step = ObserverStep(blocks.observer) if blocks.observer else None
+        if sc.controller == "mpc":
+            self.controller_step = MpcStep(blocks.mpc)
+        elif sc.controller == "pid":
+            self.controller_step = PidStep(blocks.pid, sc.control_dt_s)
+        else:
+            self.controller_step = None
 
     def command(self, y: np.ndarray, q_ref: float) -> float:
         """The torque answering the plant's measurement ``y = [q, u10_erls, u10_chord]``
         (updates the observer with ``q`` and the scenario's vibration output)."""
-        b = self.blocks
-        sc = b.scenario
-        if sc.controller == "mpc":
-            xh = b.observer.step(y[self._rows], self.u_prev)
-            res = b.mpc.step(xh, q_ref)
-            self.last_mpc = res
-            u = res.tau_nm
-        elif sc.controller == "pid":
-            u = b.pid.step(q_ref, float(y[0]), sc.control_dt_s)
+        k = self._k
+        self._k += 1
+        step = self.controller_step
+        if isinstance(step, MpcStep):
+            est = self.observer_step.step(k, y[self._rows])
+            cmd = step.answer(k, est.x_hat, q_ref, math.nan, k)
+            self.last_mpc = cmd.mpc
+            self.observer_step.note_command(k, cmd.tau_nm)
+            u = cmd.tau_nm
+        elif step is not None:
+            u = step.answer(k, float(y[0]), q_ref, k).tau_nm
         else:
             u = 0.0
         self.u_prev = u
@@ -394,3 +394,31 @@ def scenario_from_dict(d: dict) -> Scenario:
         kw["perturb"] = tuple(sorted(kw["perturb"].items()))
     return Scenario(**kw)
 
+
+
+def realtime_graph_scenario(scenario: Scenario, keep_mpc_delay: bool = False,
+                            keep_pid: bool = False) -> Scenario:
+    """The scenario as the realtime ROS 2 graph runs it.
+
+    The realtime plant applies a command from its next tick: one period of transport delay.
+    The MPC is told so (``delay_steps = 1``), and a PID left at its default tuning, unstable
+    with that delay, gets the delay-robust one (:func:`realtime_pid_config`).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    keep_mpc_delay : bool
+        The user set ``mpc.delay_steps``: the MPC is left as it is.
+    keep_pid : bool
+        The user set a ``pid.*`` value: the PID is left as it is.
+
+    Returns
+    -------
+    Scenario
+    """
+    if scenario.controller == "mpc" and not keep_mpc_delay:
+        return replace(scenario, mpc=replace(scenario.mpc or scenario.mpc_config(),
+                                             delay_steps=1))
+    if scenario.controller == "pid" and scenario.pid is None and not keep_pid:
+        return replace(scenario, pid=realtime_pid_config())
+    return scenario

@@ -42,11 +42,12 @@ import re
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from flexmpc_ros.config import field_kinds
 from flexmpc_ros.control.mpc import MpcConfig
 from flexmpc_ros.control.observer import ObserverConfig
 from flexmpc_ros.control.pid import PidConfig
 from flexmpc_ros.model.erls import VIBRATION_OUTPUTS
-from flexmpc_ros.params import PERTURBABLE, field_kinds
+from flexmpc_ros.params import PERTURBABLE
 from flexmpc_ros.sim.closedloop import CONTROLLERS
 from flexmpc_ros.sim.metrics import CHORD_KEYS, CHORD_PREFIX, METRIC_KEYS
 
