@@ -32,7 +32,7 @@ TOL = {
 PY = sys.executable
 
 
-class TestGraph:
+class LiveGraph:
     """A leased domain, node processes and an rclpy node of the test on it."""
 
     def __init__(self):
@@ -112,7 +112,7 @@ class TestGraph:
 
 @pytest.fixture
 def graph():
-    g = TestGraph()
+    g = LiveGraph()
     yield g
     g.close()
 
