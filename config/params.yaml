@@ -10,6 +10,7 @@
     torque_noise_std_nm: 0.0
     noise_q_std_rad: 0.0
     noise_u10_std_m: 0.0
+    encoder_counts_per_turn: 0
     tau_max_nm: 5.0
     seed: 0
     model.E: 210000000000.0

@@ -121,6 +121,9 @@ class ActuatorSensorConfig:
                                     0.0, 1e3)
     noise_q_std_rad: float = _f(0.0, "encoder white noise on q", "rad", 0.0, 1.0)
     noise_u10_std_m: float = _f(0.0, "white noise on the measured u10_local", "m", 0.0, 1.0)
+    encoder_counts_per_turn: int = _f(
+        0, "encoder resolution: the measured q is a whole number of 2 pi / counts (after the "
+        "noise; 0: not quantized)", "counts/turn", 0, 2**31 - 1)
     seed: int = _f(0, "seed of the plant's noise generator", "", 0, 2**31 - 1)
 
     def __post_init__(self):

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flexmpc_ros.sim.closedloop import ControlLoop, Scenario, build_blocks
+from flexmpc_ros.sim.closedloop import ControlLoop, Scenario, build_blocks, simulate
 from flexmpc_ros.sim.loop import (
     ControllerStep,
     MpcStep,
@@ -301,3 +301,16 @@ def test_replaying_a_run_through_the_steps_reproduces_its_commands_and_estimates
     assert [c for _, c in new_cmd] == [cmds[s] for s in stamps]
     np.testing.assert_allclose(np.array([e.x_hat for e in est]), np.array(xs),
                                rtol=0, atol=TOL["exact"])
+
+
+def test_a_command_delay_applies_each_answer_one_period_later_and_tells_observer_and_mpc():
+    sc = Scenario(duration_s=1.0, command_delay_steps=1)
+    assert sc.mpc_config().delay_steps == 1
+    assert ControlLoop(build_blocks(sc, with_plant=False)).observer_step.input_delay_steps == 1
+    r = simulate(sc)
+    kc = sc.ticks_per_control
+    assert r.tau_nm[0] == 0.0                          # nothing answered before the first period
+    np.testing.assert_array_equal(r.tau_nm[kc:-1:kc], r.tau_cmd_nm[:-1])
+    assert r.metrics["stable"] and r.metrics["settle_0p02mm_ms"] < 1000
+    with pytest.raises(ValueError, match="command_delay_steps"):
+        Scenario(command_delay_steps=2)

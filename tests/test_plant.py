@@ -180,6 +180,23 @@ def test_no_noise_by_default():
     assert y.shape == (3,)
 
 
+def test_encoder_reports_whole_counts_of_q_and_leaves_u10_alone():
+    counts = 2**16
+    step = 2 * math.pi / counts
+    plant = PlantEmulator(actuator=ActuatorSensorConfig(encoder_counts_per_turn=counts))
+    errors = []
+    for _ in range(300):
+        y = plant.step(2.0, DT_S)
+        true = plant.true_outputs()
+        assert y[0] == round(y[0] / step) * step      # a whole number of counts
+        errors.append(y[0] - true[0])
+        np.testing.assert_array_equal(y[1:], true[1:])
+    errors = np.abs(errors)
+    assert errors.max() <= step / 2 * (1 + 1e-9)
+    assert errors.max() > step / 4                    # it does quantize (300 distinct angles)
+    assert abs(plant.measure()[0] - plant.true_outputs()[0]) <= step / 2 * (1 + 1e-9)
+
+
 # ---------------------------------------------------------------- validation
 @pytest.mark.parametrize("dt", [0.0, -1e-3, float("nan"), float("inf")])
 def test_invalid_dt_raises(dt):
@@ -206,6 +223,7 @@ def test_invalid_plant_params_name_the_field(field, value):
     ("tau_max_nm", -1.0), ("tau_max_nm", float("nan")), ("torque_gain", -0.5),
     ("torque_gain", float("inf")), ("torque_noise_std_nm", -0.1), ("noise_q_std_rad", -1e-3),
     ("noise_u10_std_m", float("nan")), ("seed", -1), ("seed", 1.5),
+    ("encoder_counts_per_turn", -1), ("encoder_counts_per_turn", 2.5),
 ])
 def test_invalid_actuator_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):

@@ -142,6 +142,12 @@ def test_key_covers_the_whole_scenario_and_only_it():
         assert scenario_key(build_scenario(other)) != scenario_key(a), other
 
 
+def test_a_study_sets_the_encoder_and_the_command_delay():
+    sc = build_scenario({"encoder_counts_per_turn": 65536, "command_delay_steps": 1})
+    assert sc.actuator().encoder_counts_per_turn == 65536 and sc.command_delay_steps == 1
+    assert scenario_key(sc) != scenario_key(build_scenario({"command_delay_steps": 1}))
+
+
 def test_seeds_derived_from_the_point():
     sc = {"duration_s": 0.5, "torque_noise_std_nm": 0.1}
     s0, s1 = build_scenario(dict(sc, replicate=0)), build_scenario(dict(sc, replicate=1))

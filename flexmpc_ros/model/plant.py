@@ -179,12 +179,18 @@ class PlantEmulator:
         self._y_true_of = self.x          # the state they belong to
 
     def _noisy(self, y: np.ndarray) -> np.ndarray:
-        """``y`` plus the sensor noise (the noise stream advances only while a std is set)."""
+        """``y`` plus the sensor noise (the noise stream advances only while a std is set), with
+        q quantized to the encoder's counts if a resolution is set."""
         a = self.actuator
-        if a.noise_q_std_rad == 0.0 and a.noise_u10_std_m == 0.0:
-            return y
-        noise = self._rng_sensor.standard_normal(3)
-        return y + noise * np.array([a.noise_q_std_rad, a.noise_u10_std_m, a.noise_u10_std_m])
+        if a.noise_q_std_rad != 0.0 or a.noise_u10_std_m != 0.0:
+            noise = self._rng_sensor.standard_normal(3)
+            y = y + noise * np.array([a.noise_q_std_rad, a.noise_u10_std_m, a.noise_u10_std_m])
+        if a.encoder_counts_per_turn:
+            # an incremental encoder reports whole counts: q to the nearest 2 pi / counts
+            y = y.copy()
+            step = 2.0 * math.pi / a.encoder_counts_per_turn
+            y[0] = round(y[0] / step) * step
+        return y
 
     def applied_torque(self, tau_cmd_nm: float) -> float:
         """The torque the actuator applies for a command (advances the torque-noise stream)."""

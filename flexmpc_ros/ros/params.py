@@ -234,6 +234,9 @@ SCENARIO_DOCS: dict[str, dict] = {
                         "min": 0.0, "max": 1.0},
     "noise_u10_std_m": {"doc": "white noise on each measured vibration output", "unit": "m",
                         "min": 0.0, "max": 1.0},
+    "encoder_counts_per_turn": {"doc": "encoder resolution: the measured q is a whole number "
+                                "of 2 pi / counts (0: not quantized)", "unit": "counts/turn",
+                                "min": 0, "max": 2**31 - 1},
     "tau_max_nm": {"doc": "actuator torque limit |tau| <= tau_max (controllers are capped to "
                    "it)", "unit": "N m", "min": 0.0, "max": 1e4},
     "seed": {"doc": "seed of the plant's noise generators", "unit": "", "min": 0,
@@ -358,7 +361,7 @@ def scenario_parameter_values(scenario, node: str) -> dict[str, Any]:
 #: Scalar Scenario fields each node declares.
 NODE_SCALARS: dict[str, tuple[str, ...]] = {
     "plant": ("duration_s", "control_dt_s", "q0_rad", "torque_noise_std_nm", "noise_q_std_rad",
-              "noise_u10_std_m", "tau_max_nm", "seed"),
+              "noise_u10_std_m", "encoder_counts_per_turn", "tau_max_nm", "seed"),
     "observer": ("control_dt_s", "q0_rad", "vibration_output"),
     "controller": ("control_dt_s", "q0_rad", "tau_max_nm", "vibration_output"),
     "pid": ("control_dt_s", "tau_max_nm"),

@@ -70,6 +70,13 @@ class Scenario:
     torque_noise_std_nm: float = 0.0
     noise_q_std_rad: float = 0.0
     noise_u10_std_m: float = 0.0
+    #: Encoder resolution of the measured q (0: not quantized); see ActuatorSensorConfig.
+    encoder_counts_per_turn: int = 0
+    #: Periods between a measurement and the period its command is applied in (0 or 1). With 1
+    #: the loop runs as the realtime graph does: the plant holds the previous command through
+    #: the period in which the new one is computed, the observer predicts with the command in
+    #: force, and the MPC is told (``delay_steps = 1``).
+    command_delay_steps: int = 0
     tau_max_nm: float = 5.0
     seed: int = 0
     model: PlantParams = field(default_factory=PlantParams)
@@ -98,6 +105,9 @@ class Scenario:
             )
         if not (self.duration_s > 0):
             raise ValueError(f"duration_s must be positive, got {self.duration_s}")
+        if self.command_delay_steps not in (0, 1):
+            raise ValueError(f"command_delay_steps must be 0 or 1, got "
+                             f"{self.command_delay_steps!r}")
         for name, factor in self.perturb:
             if name not in PERTURBABLE + ("torque_gain",):
                 raise ValueError(
@@ -144,7 +154,8 @@ class Scenario:
         return ActuatorSensorConfig(
             tau_max_nm=self.tau_max_nm, torque_gain=gain,
             torque_noise_std_nm=self.torque_noise_std_nm, noise_q_std_rad=self.noise_q_std_rad,
-            noise_u10_std_m=self.noise_u10_std_m, seed=self.seed,
+            noise_u10_std_m=self.noise_u10_std_m,
+            encoder_counts_per_turn=self.encoder_counts_per_turn, seed=self.seed,
         )
 
     def mpc_config(self) -> MpcConfig:
@@ -153,6 +164,8 @@ class Scenario:
             cfg = replace(cfg, tau_max_nm=self.tau_max_nm)
         if cfg.u10_output != self.vibration_output:
             cfg = replace(cfg, u10_output=self.vibration_output)
+        if self.command_delay_steps and cfg.delay_steps != self.command_delay_steps:
+            cfg = replace(cfg, delay_steps=self.command_delay_steps)
         return cfg
 
     def observer_config(self) -> ObserverConfig:
@@ -183,6 +196,10 @@ class Scenario:
         }
         if self.plant_mesh is not None:
             d["plant_mesh"] = list(self.plant_mesh)
+        if self.encoder_counts_per_turn:
+            d["encoder_counts_per_turn"] = self.encoder_counts_per_turn
+        if self.command_delay_steps:
+            d["command_delay_steps"] = self.command_delay_steps
         if self.controller == "mpc":
             m = self.mpc_config()
             d.update(hp=m.hp, hc=m.hc, mpc=asdict(m), observer=asdict(self.observer_config()))
@@ -280,7 +297,8 @@ class ControlLoop:
         self.last_mpc = None
         self._rows = [0, sc.measured_index]
         self._k = 0                       # the period, as the stamp of its measurement
-        self.observer_step = ObserverStep(blocks.observer) if blocks.observer else None
+        self.observer_step = ObserverStep(
+            blocks.observer, input_delay_steps=sc.command_delay_steps) if blocks.observer else None
         if sc.controller == "mpc":
             self.controller_step = MpcStep(blocks.mpc)
         elif sc.controller == "pid":
@@ -337,7 +355,9 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
     solve_t = np.zeros(K) if blocks.mpc else None
     status = []
     fault = None
-    u = 0.0
+    u = 0.0                 # the torque commanded to the plant this period
+    u_next = 0.0            # with a command delay: the newest answer, applied from next period
+    delayed = scenario.command_delay_steps == 1
     if recorder is not None:
         recorder.start(scenario, blocks)
     n_done = N
@@ -345,10 +365,14 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
         if i % kc == 0:
             k = i // kc
             y = plant.measure()
-            u = loop.command(y, q_ref)
+            answer = loop.command(y, q_ref)
+            if delayed:
+                u, u_next = u_next, answer
+            else:
+                u = answer
             t_ctrl[k] = plant.t_s
             y_meas[k] = y
-            cmds[k] = u
+            cmds[k] = answer
             if blocks.observer is not None:
                 xh[k] = blocks.observer.x_hat
                 res = loop.last_mpc
@@ -356,7 +380,7 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
                 solve_t[k] = res.solve_time_s
                 status.append(res.status)
             if recorder is not None:
-                recorder.control(plant.t_s, y, u, blocks, loop.last_mpc)
+                recorder.control(plant.t_s, y, answer, blocks, loop.last_mpc)
         start = snap
         try:
             plant.step(u, PLANT_DT_S)

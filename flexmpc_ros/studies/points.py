@@ -78,7 +78,8 @@ def build_scenario(params: dict) -> Scenario:
     """
     kw = {}
     for k in ("controller", "step_rad", "duration_s", "q0_rad", "control_dt_s", "tau_max_nm",
-              "torque_noise_std_nm", "noise_q_std_rad", "noise_u10_std_m", "seed",
+              "torque_noise_std_nm", "noise_q_std_rad", "noise_u10_std_m",
+              "encoder_counts_per_turn", "command_delay_steps", "seed",
               "vibration_output"):
         if k in params:
             kw[k] = params[k]

@@ -23,7 +23,9 @@ Parameters (:data:`PARAMETERS`; ``base``, axes and cases use the same names):
 - ``mesh``: the true plant's elements per link ``[crank, coupler, follower]``;
 - scenario: ``controller`` (mpc, pid, none), ``step_rad``, ``duration_s``, ``q0_rad``,
   ``control_dt_s`` or ``fc_hz``, ``tau_max_nm``, ``torque_noise_std_nm``,
-  ``noise_q_std_rad``, ``noise_u10_std_m``, ``vibration_output`` (the deflection the observer
+  ``noise_q_std_rad``, ``noise_u10_std_m``, ``encoder_counts_per_turn`` (q quantized),
+  ``command_delay_steps`` (0 or 1: a command applied one period after its measurement, as in
+  the realtime graph), ``vibration_output`` (the deflection the observer
   and the MPC use: u10_erls or u10_chord);
 - noise seeds: ``seed`` (the noise generator's seed, used as given) or ``replicate`` (an
   index; the seed is then derived from the point, :mod:`flexmpc_ros.studies.points`);
@@ -57,6 +59,7 @@ SCENARIO_FIELDS = {
     "controller": "str", "step_rad": "float", "duration_s": "float", "q0_rad": "float",
     "control_dt_s": "float", "fc_hz": "float", "tau_max_nm": "float",
     "torque_noise_std_nm": "float", "noise_q_std_rad": "float", "noise_u10_std_m": "float",
+    "encoder_counts_per_turn": "int", "command_delay_steps": "int",
     "seed": "int", "replicate": "int", "mesh": "mesh", "vibration_output": "str",
 }
 CONFIGS = {"mpc": MpcConfig, "observer": ObserverConfig, "pid": PidConfig}
