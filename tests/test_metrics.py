@@ -154,6 +154,14 @@ def test_stable_verdict():
     growing = 1e-5 * np.exp(1.0 * t) * np.sin(2 * math.pi * 39 * t)
     assert np.max(np.abs(growing)) < 1e-3
     assert _metrics(t, q, growing)["stable"] is False
+    # a stationary noisy response inside the finest settling band (sensor noise, encoder
+    # counts) is not growing, whichever half of the window has the larger peak
+    noisy = 8e-6 * np.random.default_rng(3).standard_normal(t.size)
+    noisy[t > 3.9] *= 1.6
+    assert np.max(np.abs(noisy[t > 3.9])) > 1.1 * np.max(np.abs(noisy[(t > 3.6) & (t < 3.8)]))
+    assert _metrics(t, q, noisy)["stable"] is True
+    # the same growth above the band is
+    assert _metrics(t, q, 10 * noisy)["stable"] is False
     # vibration above 1 mm at the end
     assert _metrics(t, q, 2e-3 * np.sin(2 * math.pi * 39 * t))["stable"] is False
 

@@ -286,3 +286,29 @@ def test_corner_table_judges_each_corner_against_its_blocks_nominal_point():
     assert "| controller mpc | 0.8 | 1.3 | yes | 700 | 2.33 | **no** |" in text
     assert "| controller mpc | 1.2 | 0.7 | **no** | - | - | **no** |" in text
     assert "2 of 4 corners fail; worst corner L1 1.2, E 0.7: not settled" in text
+
+
+def test_conditions_studies_spell_the_rigs_conditions_and_their_tunings():
+    import yaml
+
+    from flexmpc_ros.control.pid import PidConfig
+    from flexmpc_ros.studies import shipped_studies
+    from flexmpc_ros.studies.points import expand
+    from flexmpc_ros.studies.spec import load_study
+
+    files = shipped_studies()
+    docs = {name: yaml.safe_load(files[name].read_text()) for name in (
+        "robust_box_conditions", "robust_box_conditions_pid", "robust_box_conditions_box_tuning")}
+    for name, doc in docs.items():
+        base = doc["base"]
+        assert (base["command_delay_steps"], base["encoder_counts_per_turn"],
+                base["noise_u10_std_m"]) == (1, 2**16, 1e-6), name
+        points = expand(load_study(files[name]))
+        assert len(points) == (2 if "mesh" in doc["grid"] else 1) * 3**4, name
+        sc = points[0].scenario
+        assert sc.plant_mesh in ((4, 4, 8), (8, 8, 16)) and sc.command_delay_steps == 1
+    assert docs["robust_box_conditions_box_tuning"]["base"]["mpc"] == \
+        yaml.safe_load(files["robust_box_box_tuning"].read_text())["base"]["mpc"]
+    assert docs["robust_box_conditions_box_tuning"]["base"]["observer"] == \
+        yaml.safe_load(files["robust_box_box_tuning"].read_text())["base"]["observer"]
+    assert docs["robust_box_conditions_pid"]["base"]["pid"] == PidConfig.PRESETS["realtime_delay"]

@@ -35,7 +35,10 @@ STABLE_Q_BAND_FRACTION = 0.02  # |q - q_ref| within 2 % of the step
 STABLE_Q_BAND_ZERO_STEP_RAD = 1e-3  # band used when the step is zero
 STABLE_U10_MAX_M = 1e-3  # |u10| below 1 mm
 STABLE_GROWTH_FACTOR = 1.10  # second half may exceed the first half's peak by 10 % ...
-STABLE_GROWTH_FLOOR_M = 1e-6  # ... plus 1 um (noise floor)
+# ... plus the finest settling band (0.02 mm): a deflection that stays inside it is settled by
+# every metric of Table 2, and sensor noise or an encoder's quantization keep a stationary
+# response of that order whose peaks vary from half to half; a growing mode leaves it quickly
+STABLE_GROWTH_FLOOR_M = 2e-5
 
 # The paper's Table 2 (Boscariol, Gasparetto, Zanotto, "Model Predictive Control of a Flexible
 # Links Mechanism", Section 9.1, Table 2 "Comparison of vibration damping times and %
@@ -149,7 +152,7 @@ def compute_metrics(
             3. :math:`\max_W |u_{10}| < 1` mm;
             4. the deflection is not growing: with :math:`W` split at its middle time into
                :math:`W_1` and :math:`W_2`,
-               :math:`\max_{W_2} |u_{10}| \le 1.1 \max_{W_1} |u_{10}| + 1\,\mu m`.
+               :math:`\max_{W_2} |u_{10}| \le 1.1 \max_{W_1} |u_{10}| + 0.02` mm.
 
     Raises
     ------
