@@ -8,6 +8,8 @@ or a reference of the other would no longer equal its in-process simulation.
 from __future__ import annotations
 
 import math
+import os
+import re
 import subprocess
 import sys
 import threading
@@ -98,12 +100,18 @@ def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
     t0 = time.monotonic()
     barrier = threading.Barrier(len(RIGS))
     results: dict[str, object] = {}
+    announced: dict[str, tuple[str, bool]] = {}
 
     def run(ns: str, sc: Scenario, domain_id: int) -> None:
+        def announce(text: str) -> None:
+            # said while the graph runs: every process it names is alive at that moment
+            pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", text)]
+            announced[ns] = (text, bool(pids) and all(_alive(p) for p in pids))
+
         try:
             results[ns] = launch.run_graph(
                 sc, mode="lockstep", bag=tmp_path / f"{ns.strip('/')}.mcap", namespace=ns,
-                domain_id=domain_id, on_started=_Together(barrier),
+                domain_id=domain_id, on_started=_Together(barrier), announce=announce,
                 run_timeout_s=RUN_TIMEOUT_S)
         except BaseException as exc:  # noqa: BLE001 - reported below
             results[ns] = exc
@@ -122,6 +130,12 @@ def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
         res = results.get(ns)
         assert isinstance(res, launch.RunResult), f"{ns}: {res!r}"
         assert res.domain_id == lease.domain_id
+        # the start announcement (flexmpc run prints it): domain, namespace, processes, nodes
+        text, alive = announced[ns]
+        assert alive, text
+        assert f"ROS_DOMAIN_ID={lease.domain_id} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST" in text
+        assert f"namespace {ns};" in text and "plant" in text and "recorder" in text, text
+        assert ("controller" if sc.controller == "mpc" else "pid") in text, text
         run = read_run(res.bag)
         assert run.metadata["namespace"] == ns
         # the file holds the names of the graph, every one under its namespace
@@ -164,3 +178,11 @@ def test_two_namespaced_graphs_in_one_domain_do_not_cross(tmp_path):
                 want_v, got_v = ref.metrics[key], m[key]
                 assert (got_v is None and want_v is None) or math.isclose(
                     got_v, want_v, rel_tol=TOL, abs_tol=TOL), (ns, key, got_v, want_v)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
