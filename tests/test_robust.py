@@ -312,3 +312,26 @@ def test_conditions_studies_spell_the_rigs_conditions_and_their_tunings():
     assert docs["robust_box_conditions_box_tuning"]["base"]["observer"] == \
         yaml.safe_load(files["robust_box_box_tuning"].read_text())["base"]["observer"]
     assert docs["robust_box_conditions_pid"]["base"]["pid"] == PidConfig.PRESETS["realtime_delay"]
+
+
+def test_corner_table_and_heatmaps_take_a_mesh_axis_as_the_table_holds_it():
+    from flexmpc_ros.analysis.maps import heatmap_grid
+    from flexmpc_ros.commands.sweep import _fmt
+    from flexmpc_ros.studies.corners import corner_table
+    from flexmpc_ros.studies.spec import parse_study
+
+    study = parse_study({"study": "t", "grid": {"mesh": [[4, 4, 8], [8, 8, 16]],
+                                                "L1": [0.8, 1.0, 1.2]}})
+    rows = [{"mesh": mesh, "L1": l1, "stable": True, "settle_0p02mm_ms": t}
+            for mesh, times in (("4x4x8", (400.0, 300.0, 500.0)), ("8x8x16", (900.0, 300.0)))
+            for l1, t in zip((0.8, 1.0, 1.2), times, strict=False)]
+    text = corner_table(study, rows)
+    assert "| mesh 4x4x8 | 0.8 | yes | 400 | 1.33 | yes |" in text
+    assert "- mesh 4x4x8: nominal 300 ms; 0 of 2 corners fail" in text
+    # the 8/8/16 block lacks its L1 1.2 corner: it is listed and counted as failing
+    assert "| mesh 8x8x16 | 1.2 | - | no result | - | **no** |" in text
+    assert "- mesh 8x8x16: nominal 300 ms; 2 of 2 corners fail" in text
+    grid = heatmap_grid(rows, "L1", "mesh", "settle_0p02mm_ms", {"mesh": [8, 8, 16]},
+                        (0.8, 1.0, 1.2), ("8x8x16",))
+    assert grid.count.tolist() == [[1, 1, 0]] and grid.value[0, 0] == 900.0
+    assert _fmt((4, 4, 8)) == "4x4x8"

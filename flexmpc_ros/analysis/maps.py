@@ -54,6 +54,17 @@ def _num(v):
     return f if math.isfinite(f) else None
 
 
+def _same(cell, v) -> bool:
+    """A table cell equals a slice value: numbers as numbers, a mesh ``[4, 4, 8]`` as the
+    table's ``"4x4x8"``, anything else as text."""
+    if isinstance(v, (tuple, list)):
+        v = "x".join(str(n) for n in v)
+    a, b = _num(cell), _num(v)
+    if a is not None or b is not None:
+        return a == b
+    return str(cell) == str(v)
+
+
 def _stable(v) -> bool:
     return v is True or str(v).lower() == "true"
 
@@ -66,7 +77,7 @@ def heatmap_grid(rows: list[dict], x: str, y: str, value: str, at: dict | None =
     kept (unstable, else not reached, else the largest value).
     """
     at = at or {}
-    sel = [r for r in rows if all(_num(r.get(k)) == _num(v) for k, v in at.items())]
+    sel = [r for r in rows if all(_same(r.get(k), v) for k, v in at.items())]
     xs = list(x_values) if x_values is not None else sorted({_num(r[x]) for r in sel})
     ys = list(y_values) if y_values is not None else sorted({_num(r[y]) for r in sel})
     shape = (len(ys), len(xs))
@@ -188,7 +199,10 @@ def plot_summary(rows: list[dict], params: list[str], value: str, path, *, value
             ax.set_xlabel(p)
             ax.set_ylabel(value_label)
             ax.grid(alpha=0.3)
-        axes[0][0].legend(fontsize=8)
+        for ax in axes[0]:                      # the first panel with points carries the legend
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=8)
+                break
     if title:
         fig.suptitle(title, fontsize=9)
     return _save(fig, path)

@@ -11,6 +11,7 @@ import itertools
 import math
 
 from flexmpc_ros.studies.spec import FACTORS, Study
+from flexmpc_ros.studies.table import cell
 
 #: A corner passes if it is stable and settles within this multiple of the nominal time.
 NOMINAL_FACTOR = 2.0
@@ -53,7 +54,7 @@ def corner_table(study: Study, rows: list[dict], value: str = "settle_0p02mm_ms"
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     summary = []
     for combo in itertools.product(*[a.values for a in other]):
-        fixed = dict(zip([a.name for a in other], combo, strict=True))
+        fixed = {a.name: cell(v) for a, v in zip(other, combo, strict=True)}
         block = ", ".join(f"{k} {v}" for k, v in fixed.items()) or "all"
         mine = [r for r in rows if all(r.get(k) == v for k, v in fixed.items())]
         nominal = [r for r in mine if all(r.get(n) == 1.0 for n in names if n in FACTORS)]
@@ -62,7 +63,10 @@ def corner_table(study: Study, rows: list[dict], value: str = "settle_0p02mm_ms"
         for corner in itertools.product(*[extremes[n] for n in names]):
             at = dict(zip(names, corner, strict=True))
             pick = [r for r in mine if all(r.get(n) == c for n, c in at.items())]
-            if not pick:
+            if not pick:                  # a corner without a result counts as failing
+                n_fail += 1
+                lines.append("| " + " | ".join([block] + [f"{c:g}" for c in corner]
+                                               + ["-", "no result", "-", "**no**"]) + " |")
                 continue
             r = pick[0]
             t = r.get(value) if r.get("stable") else None

@@ -17,8 +17,9 @@ from flexmpc_ros.studies.points import Point
 FORMATS = ("parquet", "csv")
 
 
-def _cell(v):
-    if isinstance(v, tuple):
+def cell(v):
+    """A parameter's value as the table holds it: a mesh ``(4, 4, 8)`` as ``"4x4x8"``."""
+    if isinstance(v, (tuple, list)):
         return "x".join(str(n) for n in v)
     return v
 
@@ -37,7 +38,7 @@ def rows(points: list[Point], results: dict[str, dict]) -> tuple[list[str], list
         r = {"point": p.index, "name": p.name, "key": p.key}
         given = dict(p.inputs)
         for k in inputs:
-            r[k] = _cell(given.get(k))
+            r[k] = cell(given.get(k))
         r["seed"] = p.scenario.seed
         r.update({k: res.get(k) for k in RESULT_COLUMNS})
         out.append(r)
