@@ -46,3 +46,18 @@ def realtime_host():
                     f"the realtime budget is set for (plant step {us:.0f} us against "
                     f"{REFERENCE_STEP_US:.0f} us): a 1 kHz graph's timing is not judged here")
     return us
+
+
+@pytest.fixture
+def ctx(request):
+    """An rclpy context of its own on the domain id the test module names in
+    ``RCLPY_DOMAIN_ID`` (each module its own, so that modules never see each other's nodes);
+    shut down after the test."""
+    import rclpy
+    import rclpy.signals
+
+    c = rclpy.Context()
+    rclpy.init(context=c, domain_id=request.module.RCLPY_DOMAIN_ID,
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    yield c
+    rclpy.try_shutdown(context=c)

@@ -189,17 +189,24 @@ def _closed_form_gain(sys, cfg):
     return np.array(cols).T[0]  # first move
 
 
+def _random_unconstrained_steps(ctrl, seed: int, n: int):
+    """``n`` steps of ``ctrl`` from random states, previous torques and references of the toy
+    system's scale: ``(x, tau_prev, r, result)``, each solved without a fallback."""
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        x = rng.normal(size=4) * np.array([0.1, 1.0, 1e-4, 1e-2])
+        tau_prev, r = rng.normal(), rng.normal() * 0.3
+        res = ctrl.step(x, r, u_prev_nm=tau_prev)
+        assert res.status == "solved" and not res.fallback
+        yield x, tau_prev, r, res
+
+
 def test_unconstrained_step_equals_closed_form_gain():
     sys = toy_system()
     cfg = tight(tau_max_nm=1e6, dtau_max_nm=1e6, w_tau=1e-3, terminal_cost="none")
     K = _closed_form_gain(sys, cfg)  # without terminal cost (with: see the terminal section)
     ctrl = MpcController(sys, cfg)
-    rng = np.random.default_rng(1)
-    for _ in range(5):
-        x = rng.normal(size=4) * np.array([0.1, 1.0, 1e-4, 1e-2])
-        tau_prev, r = rng.normal(), rng.normal() * 0.3
-        res = ctrl.step(x, r, u_prev_nm=tau_prev)
-        assert res.status == "solved" and not res.fallback
+    for x, tau_prev, r, res in _random_unconstrained_steps(ctrl, seed=1, n=5):
         expected = tau_prev + K @ np.concatenate([x, [tau_prev, r]])
         assert res.tau_nm == pytest.approx(expected, abs=TOL["closed_form_tau_nm"])
         # the predicted outputs are the model's response to the returned plan
@@ -580,12 +587,7 @@ def test_unconstrained_step_with_terminal_cost_equals_closed_form(form, delay):
     ctrl = MpcController(sys, cfg)
     _, _, _, xi_ref = tail_model(sys, form, cfg.w_q, cfg.w_u10)
     first_move = _closed_form_with_terminal(sys, cfg, ctrl.terminal_weight, xi_ref)
-    rng = np.random.default_rng(3)
-    for _ in range(4):
-        x = rng.normal(size=4) * np.array([0.1, 1.0, 1e-4, 1e-2])
-        tau_prev, r = rng.normal(), rng.normal() * 0.3
-        res = ctrl.step(x, r, u_prev_nm=tau_prev)
-        assert res.status == "solved" and not res.fallback
+    for x, tau_prev, r, res in _random_unconstrained_steps(ctrl, seed=3, n=4):
         expected = tau_prev + first_move(x, tau_prev, r)
         assert res.tau_nm == pytest.approx(expected, abs=TOL["closed_form_tau_nm"])
 

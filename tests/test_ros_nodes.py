@@ -23,13 +23,8 @@ MEAS = JointStateCodec(topics.MEASUREMENT_NAMES)
 CMD = JointStateCodec(topics.COMMAND_NAMES)
 
 
-@pytest.fixture
-def ctx():
-    c = rclpy.Context()
-    rclpy.init(context=c, domain_id=232,
-               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-    yield c
-    rclpy.try_shutdown(context=c)
+#: domain id of this module's rclpy context (the ``ctx`` fixture of conftest.py)
+RCLPY_DOMAIN_ID = 232
 
 
 def _capture(node, attr="pub_cmd"):

@@ -49,13 +49,8 @@ class DemoConfig:
             raise ValueError(f"DemoConfig needs lo < hi, got lo={self.lo}, hi={self.hi}")
 
 
-@pytest.fixture
-def ctx():
-    c = rclpy.Context()
-    rclpy.init(context=c, domain_id=231,
-               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-    yield c
-    rclpy.try_shutdown(context=c)
+#: domain id of this module's rclpy context (the ``ctx`` fixture of conftest.py)
+RCLPY_DOMAIN_ID = 231
 
 
 def _node(ctx, name="demo", overrides=()):

@@ -6,12 +6,10 @@ block sequence of maps (yaml-cpp style, no trailing newline)::
     - history: keep_last
       depth: 10
       reliability: reliable
-      durability: volatile
+      ...
       deadline:
         sec: 9223372036
-        nsec: 854775807
       ...
-      avoid_ros_namespace_conventions: false
 
 Since metadata version 9 (Jazzy) the policies are strings; older bags hold the rmw enum integers,
 which :func:`qos_from_yaml` maps to the same strings.
