@@ -9,6 +9,7 @@ marked; :func:`plot_summary` draws one value of every point against each varied 
 from __future__ import annotations
 
 import math
+import textwrap
 from dataclasses import dataclass
 
 import numpy as np
@@ -143,8 +144,9 @@ def plot_heatmap(grid: Grid, path, *, xlabel: str, ylabel: str, value_label: str
     ax.set_yticks(range(0, ny, step_y), [_fmt(v) for v in grid.y[::step_y]])
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    if title:
-        ax.set_title(title, fontsize=9)
+    if title:                   # wrapped to the figure's width (about 11 characters per inch)
+        width = int(fig.get_figwidth() * 11)
+        ax.set_title(textwrap.fill(title, width), fontsize=9)
     fig.colorbar(im, ax=ax, label=value_label)
     handles = []
     if grid.unstable.any():
