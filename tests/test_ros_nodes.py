@@ -297,3 +297,33 @@ def test_pid_node_matches_the_inprocess_pid_and_guards_inputs(ctx):
         assert cmds[-1].effort[0] == ref.last_output_nm and node.pid.n_invalid_inputs == 1
     finally:
         node.destroy_node()
+
+
+def test_deferred_statuses_go_out_in_the_slack_one_per_period_or_from_the_next_timer(ctx):
+    from flexmpc_ros.ros import diagnostics as diag_mod
+    from flexmpc_ros.ros.diagnostics import OK, Diagnostics, publish_due
+
+    nodes = [rclpy.create_node(f"slack_{k}", context=ctx) for k in range(2)]
+    try:
+        diags = [Diagnostics(n, lambda: (OK, "ok", {}), period_s=60.0, deferred=True)
+                 for n in nodes]
+        assert not diag_mod._DUE
+        for d in diags:                 # both periods come: marked due, nothing sent
+            d._on_period()
+        assert [d.published for d in diags] == [0, 0]
+        publish_due()                   # one control period's slack: the first one only
+        assert [d.published for d in diags] == [1, 0]
+        publish_due()
+        assert [d.published for d in diags] == [1, 1]
+        publish_due()                   # nothing due
+        assert [d.published for d in diags] == [1, 1]
+        diags[0]._on_period()           # due, then a whole period without slack: the timer
+        diags[0]._on_period()           # sends it itself
+        assert diags[0].published == 2 and not diag_mod._DUE
+        immediate = Diagnostics(nodes[1], lambda: (OK, "ok", {}), period_s=60.0)
+        immediate._on_period()          # not deferred (lockstep): at once
+        assert immediate.published == 1 and not diag_mod._DUE
+    finally:
+        diag_mod._DUE.clear()
+        for n in nodes:
+            n.destroy_node()

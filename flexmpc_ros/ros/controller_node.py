@@ -52,7 +52,7 @@ from ..recording import content, topics
 from ..recording.content import state_from_estimate
 from ..sim.loop import SAFE_COMMANDS, MpcStep
 from .codec import CdrError, JointStateCodec
-from .diagnostics import ERROR, OK, WARN, CounterReport, Diagnostics, endpoint_counts
+from .diagnostics import ERROR, OK, WARN, CounterReport, Diagnostics, endpoint_counts, publish_due
 from .inputs import ReferenceInput
 from .node import MODES, FlexNode, run_node, wall_ns
 from .params import ConfigParameters, ScenarioParameters
@@ -141,6 +141,8 @@ class ControllerBase(FlexNode):
     def take_input(self, data: bytes) -> None:
         """A serialized input (from the subscription, or handed over in-process)."""
         self._arrived(lambda: self._handle(data))
+        if self.realtime and self.sub_in is not None:   # composed: the observer's slack
+            publish_due()
 
     def _arrived(self, answer) -> None:
         """An input came: ``answer()`` handles it now, or once the reference is known."""
@@ -248,7 +250,7 @@ class MpcNode(ControllerBase):
         self.last_status = ""
         self.safe_stop = False
         self.diagnostics = Diagnostics(self, self._status, self.cfg.diagnostics_period_s,
-                                       self._endpoints())
+                                       self._endpoints(), deferred=self.realtime)
         self.get_logger().info(
             f"{self.cfg.mode} MPC: Hp {self.mpc.config.hp}, Hc {self.mpc.config.hc}, Ts "
             f"{self.mpc.dt_s * 1e3:g} ms, {self.nx} states")

@@ -8,6 +8,7 @@ rate, deadline misses, stale/invalid inputs, solver figures, and the matched-end
 from __future__ import annotations
 
 import os
+from collections import deque
 from collections.abc import Callable, Mapping
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -67,6 +68,10 @@ class Diagnostics:
         ``stamp_ns() -> int``: the header stamp [ns]; default the node's clock (simulated
         under ``use_sim_time``). The lockstep plant, the source of simulated time, gives its
         own simulated time, so that a run's statuses share the time base of its data.
+    deferred : bool
+        A node with a deadline (realtime): when the period comes the status is only marked
+        due and goes out at the node's next :func:`publish_due` (at the latest one period
+        later, from the timer, if the node's loop has stopped).
     """
 
     def __init__(
@@ -76,6 +81,7 @@ class Diagnostics:
         period_s: float = 0.2,
         endpoints: Callable[[], dict[str, int]] | None = None,
         stamp_ns: Callable[[], int] | None = None,
+        deferred: bool = False,
     ):
         self._node = node
         self._stamp_ns = stamp_ns
@@ -86,11 +92,20 @@ class Diagnostics:
         self._pub = node.create_publisher(DiagnosticArray, topics.node_topic(topics.DIAGNOSTICS),
                                           qos(topics.DIAGNOSTICS))
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._timer = node.create_timer(float(period_s), self.publish, clock=steady)
+        self.deferred = deferred
+        self._timer = node.create_timer(float(period_s), self._on_period, clock=steady)
         self._last_endpoints: dict[str, int] | None = None
         if endpoints is not None:  # report a change of the graph at once (the launcher waits)
             self._watch = node.create_timer(0.02, self._check_endpoints, clock=steady)
         self.published = 0
+
+    def _on_period(self) -> None:
+        if not self.deferred:
+            self.publish()
+        elif self in _DUE:            # a whole period without a control period's slack
+            self.publish()
+        else:
+            _DUE.append(self)
 
     def _check_endpoints(self) -> None:
         if self._endpoints() != self._last_endpoints:
@@ -98,6 +113,8 @@ class Diagnostics:
 
     def publish(self) -> None:
         """Publish the node's status now."""
+        if self in _DUE:
+            _DUE.remove(self)
         level, message, values = self._status()
         st = DiagnosticStatus()
         st.level = bytes([int(level) & 0xFF])
@@ -121,6 +138,25 @@ class Diagnostics:
     def wait_delivered(self, timeout_s: float = 1.0) -> bool:
         """Block until subscribers acknowledged what was published (reliable QoS)."""
         return self._pub.wait_for_all_acked(Duration(seconds=timeout_s))
+
+
+#: Statuses of this process waiting for the slack of a control period (deferred ones).
+_DUE: deque[Diagnostics] = deque()
+
+
+def publish_due() -> None:
+    """Publish the status that has waited longest in this process, if one is due.
+
+    A node with a deadline calls this at the end of its period's work (the realtime plant
+    after its tick, the controller side after its command). A status costs several hundred
+    microseconds of Python (the values, their text, the message), as much as the period's
+    control work; published from its own timer it lands at a random point of the period and
+    delays the next measurement's answer past the deadline whenever it lands just before it.
+    Published here, it takes the slack that follows the answer, one status per period, so that
+    two nodes composed in one process never spend two in one period.
+    """
+    if _DUE:
+        _DUE.popleft().publish()
 
 
 def endpoint_counts(publishers: Mapping[str, object], subscriptions: Mapping[str, object]):

@@ -48,7 +48,7 @@ from ..config import validate_fields
 from ..recording import content, topics
 from ..sim.loop import ObserverStep
 from .codec import CdrError, JointStateCodec
-from .diagnostics import OK, WARN, CounterReport, Diagnostics, endpoint_counts
+from .diagnostics import OK, WARN, CounterReport, Diagnostics, endpoint_counts, publish_due
 from .node import MODES, FlexNode, run_node, wall_ns
 from .params import ConfigParameters, ScenarioParameters
 from .qos import QOS_OVERRIDES, pub_qos, qos
@@ -151,7 +151,7 @@ class ObserverNode(FlexNode):
             subs[topics.TORQUE_COMMAND] = self.sub_cmd
         self.diagnostics = Diagnostics(
             self, self._status, self.cfg.diagnostics_period_s,
-            endpoint_counts({topics.STATE_ESTIMATE: self.pub_est}, subs))
+            endpoint_counts({topics.STATE_ESTIMATE: self.pub_est}, subs), deferred=self.realtime)
         self._timer = self.create_timer(0.01, self._on_timer,
                                         clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
@@ -208,6 +208,8 @@ class ObserverNode(FlexNode):
                else math.nan)
         self._t_step = time.perf_counter()
         self.observer_step.measurement(m.stamp_ns, y, tau, self._now_ns())
+        if self.realtime:       # the period's work is done (composed: the command too)
+            publish_due()
 
     def _on_timer(self) -> None:
         upd = self.node_params.take_update()

@@ -51,7 +51,7 @@ class PidNode(ControllerBase):
         self.meas_codec = JointStateCodec(topics.MEASUREMENT_NAMES)
         self._setup_common(topics.MEASUREMENT)
         self.diagnostics = Diagnostics(self, self._status, self.cfg.diagnostics_period_s,
-                                       self._endpoints())
+                                       self._endpoints(), deferred=self.realtime)
         c = self.pid.config
         self.get_logger().info(
             f"{self.cfg.mode} PID: kp {c.kp:g}, ki {c.ki:g}, kd {c.kd:g}, Ts "

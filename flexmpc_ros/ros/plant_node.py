@@ -67,7 +67,7 @@ from std_srvs.srv import Trigger
 from ..config import validate_fields
 from ..recording import content, topics
 from .codec import CDR_LE, CdrError, JointStateCodec, split_stamp
-from .diagnostics import ERROR, OK, WARN, CounterReport, Diagnostics, endpoint_counts
+from .diagnostics import ERROR, OK, WARN, CounterReport, Diagnostics, endpoint_counts, publish_due
 from .node import MODES, FlexNode, run_node, wall_ns
 from .params import ConfigParameters, ScenarioParameters
 from .qos import QOS_OVERRIDES, pub_qos, qos
@@ -237,7 +237,7 @@ class PlantNode(FlexNode):
         self.diagnostics = Diagnostics(
             self, self._status, cfg.diagnostics_period_s,
             endpoint_counts(pubs, {topics.TORQUE_COMMAND: self.sub_cmd}),
-            stamp_ns=None if self.realtime else self._sim_now_ns)
+            stamp_ns=None if self.realtime else self._sim_now_ns, deferred=self.realtime)
         self._steady = RclClock(clock_type=ClockType.STEADY_TIME)
         self._watch_timer = self.create_timer(0.01, self._on_watch, clock=self._steady)
         self._tick_timer = None
@@ -478,6 +478,7 @@ class PlantNode(FlexNode):
         self.rate.tick(now)
         self._publish_state(stamp, start, tau, age,
                             self.cmd_latency_s if self.cmd_tick is not None else math.nan)
+        publish_due()           # in the slack before the command comes and the next tick
         if self.i >= self.n_ticks:
             # no extra final state here: its stamp would be no tick's, and a recording's
             # per-tick topics are checked for holes by their common stamps

@@ -48,11 +48,23 @@ class Samples:
         self.count += 1
 
     def stats(self, scale: float = 1.0) -> dict[str, float]:
+        """Median, 99th percentile (linear between ranks, as ``np.percentile``) and maximum.
+
+        The order statistics come from one ``np.partition`` of the samples, not from a sort
+        per figure: a node's status reads several of these windows, and it is published
+        within a realtime period's slack.
+        """
         vals = self._buf[np.isfinite(self._buf)]
-        if vals.size == 0:
+        n = vals.size
+        if n == 0:
             return {"median": math.nan, "p99": math.nan, "max": math.nan}
+        m_lo, m_hi = (n - 1) // 2, n // 2
+        rank = 0.99 * (n - 1)
+        p_lo, p_hi = math.floor(rank), math.ceil(rank)
+        part = np.partition(vals, sorted({m_lo, m_hi, p_lo, p_hi, n - 1}))
+        lo, hi = float(part[p_lo]), float(part[p_hi])
         return {
-            "median": float(np.median(vals)) * scale,
-            "p99": float(np.percentile(vals, 99.0)) * scale,
-            "max": float(np.max(vals)) * scale,
+            "median": 0.5 * (float(part[m_lo]) + float(part[m_hi])) * scale,
+            "p99": (lo + (hi - lo) * (rank - p_lo)) * scale,
+            "max": float(part[n - 1]) * scale,
         }
