@@ -129,7 +129,13 @@ def test_realtime_mpc_keeps_deadlines(tmp_path_factory, realtime_host):
     m = run_metrics(run)
     counts = {t: info.count for t, info in run.topics.items()}
     assert len(run.joint(topics.APPLIED_COMMAND)) == counts[topics.PLANT_STATE] == sc.n_plant_steps
-    assert counts[topics.MEASUREMENT] == sc.n_plant_steps
+    # the run starts once the loop is closed: before tick 0 the plant published its resting
+    # measurement each period (plant_node, first_command_s), and tick 0 applies a command
+    n_pre = int(res.plant_status["prerun_periods"])
+    st_meas = run.joint(topics.MEASUREMENT).stamp_ns
+    assert counts[topics.MEASUREMENT] == sc.n_plant_steps + n_pre
+    assert np.sum(st_meas < run.joint(topics.PLANT_STATE).stamp_ns.min()) == n_pre
+    assert m["startup_ticks_without_command"] == 0, m
     assert m["messages_lost"] == 0
     assert m["on_time_fraction"] >= TOL["realtime_on_time_min"], m
     assert m["latency_median_us"] <= TOL["realtime_latency_median_max_us"], m

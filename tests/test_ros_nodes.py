@@ -327,3 +327,51 @@ def test_deferred_statuses_go_out_in_the_slack_one_per_period_or_from_the_next_t
         diag_mod._DUE.clear()
         for n in nodes:
             n.destroy_node()
+
+
+def test_realtime_plant_holds_its_run_until_the_first_command_closes_the_loop(ctx):
+    """With ``first_command_s`` the realtime plant publishes its resting measurement each
+    period without stepping; the first valid answer to one starts the run at the next tick,
+    which applies it one period old; later answers to pre-run measurements are ignored."""
+    from flexmpc_ros.ros.plant_node import PlantNode
+
+    node = PlantNode(context=ctx, start_parameter_services=False, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("start", value="trigger"),
+        Parameter("first_command_s", value=30.0)])
+    meas, states = _capture(node, "pub_meas"), _capture(node, "pub_state")
+    try:
+        node._begin()
+        for _ in range(3):
+            node._on_tick()
+        assert len(meas) == 3 and not states and node.i == 0 and node.prerun
+        assert node._status()[1] == "waiting for the first command"
+        node._on_command(CMD.encode(meas[1].stamp_ns, None, None, [1.5]))
+        node._on_command(CMD.encode(meas[2].stamp_ns, None, None, [-2.0]))   # ignored
+        assert node.n_prerun_answers == 1 and sum(node.counts.values()) == 0
+        node._on_tick()                                  # tick 0 of the run
+        assert not node.prerun and node.i == 1 and len(states) == 1 and len(meas) == 4
+        assert states[0].effort[0] == 1.5                 # the applied torque
+        age = states[0].position[-1]                     # crank_command: the command's age
+        assert age == pytest.approx(1e-3)
+        assert node.n_watchdog_ticks == 0 and node.n_not_on_time == 0
+    finally:
+        node.destroy_node()
+
+
+def test_realtime_plant_starts_without_a_command_after_first_command_s(ctx):
+    from flexmpc_ros.ros.plant_node import PlantNode
+
+    node = PlantNode(context=ctx, start_parameter_services=False, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("start", value="trigger"),
+        Parameter("first_command_s", value=0.01)])
+    meas, states = _capture(node, "pub_meas"), _capture(node, "pub_state")
+    try:
+        node._begin()
+        node._on_tick()
+        assert node.prerun and not states and len(meas) == 1
+        time.sleep(0.02)
+        node._on_tick()                                  # the wait is over: the run starts
+        assert not node.prerun and node.i == 1 and len(states) == 1
+        assert node.u == 0.0
+    finally:
+        node.destroy_node()

@@ -122,6 +122,12 @@ class PlantNodeConfig:
     max_command_age_s: float = field(default=0.05, metadata={
         "doc": "realtime: refuse commands answering measurements older than this (stale)",
         "unit": "s", "min": 1e-3, "max": 60.0})
+    first_command_s: float = field(default=0.0, metadata={
+        "doc": "realtime: before the run, publish the resting measurement every control "
+        "period until a valid command answers one, for at most this long; the run (tick 0, "
+        "which applies that command) starts at the next control instant. 0: the run starts at "
+        "once, with zero torque until the first command", "unit": "s", "min": 0.0,
+        "max": 60.0})
     linger_s: float = field(default=0.5, metadata={
         "doc": "at the end, wait at most this long for subscribers to acknowledge the last "
         "messages (reliable QoS)", "unit": "s", "min": 0.0, "max": 60.0})
@@ -147,6 +153,9 @@ class PlantNodeConfig:
         _positive(self, ("command_timeout_s", "max_command_age_s", "diagnostics_period_s"))
         if not (math.isfinite(self.watchdog_s) and self.watchdog_s >= 0):
             raise ValueError(f"PlantNodeConfig.watchdog_s must be >= 0, got {self.watchdog_s!r}")
+        if not (math.isfinite(self.first_command_s) and self.first_command_s >= 0):
+            raise ValueError(f"PlantNodeConfig.first_command_s must be >= 0, got "
+                             f"{self.first_command_s!r}")
         if not (math.isfinite(self.linger_s) and self.linger_s >= 0):
             raise ValueError(f"PlantNodeConfig.linger_s must be >= 0, got {self.linger_s!r}")
 
@@ -229,6 +238,10 @@ class PlantNode(FlexNode):
         self.n_watchdog_ticks = 0
         self.n_overruns = 0
         self.n_not_on_time = 0
+        self.prerun = False                 # realtime: waiting for the first command
+        self.n_prerun_periods = 0
+        self.n_prerun_answers = 0           # answers to pre-run measurements after the first
+        self._prerun_deadline = 0.0
         self.watchdog_active = False
         self.latency = Samples(5000)
         self.rate = RateMeter()
@@ -267,6 +280,9 @@ class PlantNode(FlexNode):
         self.t_start_wall = time.perf_counter()
         self.get_logger().info("started")
         if self.realtime:
+            wait = self.cfg.first_command_s
+            self.prerun = wait > 0
+            self._prerun_deadline = self.t_start_wall + wait
             self._tick_timer = self.create_timer(self.dt_s, self._on_tick, clock=self._steady)
         else:
             self._advance_lockstep()
@@ -324,6 +340,10 @@ class PlantNode(FlexNode):
         if tick is None:
             oldest = next(iter(self.stamp_tick), None)
             return self._refuse("stale" if oldest is None or stamp < oldest else "unknown_stamp")
+        if tick < 0 and self.cmd_tick is not None:
+            # another answer to a pre-run measurement: the run starts from the first one
+            self.n_prerun_answers += 1
+            return None
         if self.cmd_tick is not None and tick <= self.cmd_tick:
             return self._refuse("stale")
         if self.realtime:
@@ -437,9 +457,36 @@ class PlantNode(FlexNode):
                 return
             self._step_and_publish(stamp)
 
+    def _prerun_tick(self) -> bool:
+        """Realtime, before the run: the resting measurement every control period, stamped as
+        answered before tick 0, until a command answers one or ``first_command_s`` passes.
+        True: the run starts at this tick.
+
+        The controller side's first answer can take tens of milliseconds (its first
+        measurement, its first solve); a run whose clock started with the plant would begin
+        its step response that much late and count the wait in its settling time. At rest with
+        zero torque the plant does not move, so holding its clock until the loop is closed
+        changes nothing but the time origin."""
+        k = self.n_prerun_periods
+        if k % self.kc == 0:
+            if self.cmd_tick is not None or time.perf_counter() > self._prerun_deadline:
+                self.prerun = False
+                if self.cmd_tick is None:
+                    self.get_logger().warning(
+                        f"no command within {self.cfg.first_command_s:g} s: starting the run "
+                        f"with {self.cfg.on_missing_command} torque")
+                self.t_start_wall = time.perf_counter()
+                return True
+            # mapped to tick -kc: its answer is in force at tick 0 with the age of one period
+            self._publish_measurement(wall_ns(), -self.kc)
+        self.n_prerun_periods += 1
+        return False
+
     def _on_tick(self) -> None:
         """Realtime: one plant period on the wall clock."""
         if self.state != "running":
+            return
+        if self.prerun and not self._prerun_tick():
             return
         now = time.perf_counter()
         if self.prev_tick_wall is not None and now - self.prev_tick_wall > 1.5 * self.dt_s:
@@ -557,6 +604,8 @@ class PlantNode(FlexNode):
             "latency_max_us": lat["max"],
             "sensor_fault": self.cfg.sensor_fault,
             "sensor_fault_measurements": self.n_sensor_fault,
+            "prerun_periods": self.n_prerun_periods,
+            "prerun_answers": self.n_prerun_answers,
         }
         values.update({f"refused_{r}": n for r, n in self.counts.items()})
         if self.fault:
@@ -576,6 +625,8 @@ class PlantNode(FlexNode):
             return WARN, news, values
         if self.state == "waiting_start":
             return OK, f"waiting for start ({self.cfg.start})", values
+        if self.prerun:
+            return OK, "waiting for the first command", values
         return OK, self.state, values
 
 

@@ -95,6 +95,10 @@ def expected_matches(controller: str, mode: str, recorded: Iterable[str] | None 
     return out
 
 
+#: Realtime: the plant holds its run until the first command, for at most this long [s].
+FIRST_COMMAND_S = 2.0
+
+
 def node_parameters(scenario, node: str, mode: str, bag: str | None = None,
                     overrides: Iterable[tuple[str, str, Any]] = (),
                     run_metadata: dict | None = None) -> dict[str, Any]:
@@ -109,6 +113,8 @@ def node_parameters(scenario, node: str, mode: str, bag: str | None = None,
         values.update(ros_params.scenario_parameter_values(scenario, node))
     if node == "plant":
         values["start"] = "trigger"
+        if mode == "realtime":      # the run starts once the loop is closed (plant_node)
+            values["first_command_s"] = FIRST_COMMAND_S
     if node == "observer" and mode == "realtime":
         values["input_delay_steps"] = 1
     if node != "plant":
