@@ -329,16 +329,21 @@ def test_deferred_statuses_go_out_in_the_slack_one_per_period_or_from_the_next_t
             n.destroy_node()
 
 
-def test_realtime_plant_holds_its_run_until_the_first_command_closes_the_loop(ctx):
-    """With ``first_command_s`` the realtime plant publishes its resting measurement each
-    period without stepping; the first valid answer to one starts the run at the next tick,
-    which applies it one period old; later answers to pre-run measurements are ignored."""
+def _realtime_plant(ctx, first_command_s: float):
+    """A realtime plant started by trigger, with its measurements and states captured."""
     from flexmpc_ros.ros.plant_node import PlantNode
 
     node = PlantNode(context=ctx, start_parameter_services=False, parameter_overrides=[
         Parameter("mode", value="realtime"), Parameter("start", value="trigger"),
-        Parameter("first_command_s", value=30.0)])
-    meas, states = _capture(node, "pub_meas"), _capture(node, "pub_state")
+        Parameter("first_command_s", value=first_command_s)])
+    return node, _capture(node, "pub_meas"), _capture(node, "pub_state")
+
+
+def test_realtime_plant_holds_its_run_until_the_first_command_closes_the_loop(ctx):
+    """With ``first_command_s`` the realtime plant publishes its resting measurement each
+    period without stepping; the first valid answer to one starts the run at the next tick,
+    which applies it one period old; later answers to pre-run measurements are ignored."""
+    node, meas, states = _realtime_plant(ctx, first_command_s=30.0)
     try:
         node._begin()
         for _ in range(3):
@@ -359,12 +364,7 @@ def test_realtime_plant_holds_its_run_until_the_first_command_closes_the_loop(ct
 
 
 def test_realtime_plant_starts_without_a_command_after_first_command_s(ctx):
-    from flexmpc_ros.ros.plant_node import PlantNode
-
-    node = PlantNode(context=ctx, start_parameter_services=False, parameter_overrides=[
-        Parameter("mode", value="realtime"), Parameter("start", value="trigger"),
-        Parameter("first_command_s", value=0.01)])
-    meas, states = _capture(node, "pub_meas"), _capture(node, "pub_state")
+    node, meas, states = _realtime_plant(ctx, first_command_s=0.01)
     try:
         node._begin()
         node._on_tick()

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flexmpc_ros.analysis.plots import _save
+from flexmpc_ros.studies.table import cell
 
 #: Cell colours of the marked regions.
 UNSTABLE_COLOR = "#b2182b"
@@ -55,15 +56,14 @@ def _num(v):
     return f if math.isfinite(f) else None
 
 
-def _same(cell, v) -> bool:
-    """A table cell equals a slice value: numbers as numbers, a mesh ``[4, 4, 8]`` as the
-    table's ``"4x4x8"``, anything else as text."""
-    if isinstance(v, (tuple, list)):
-        v = "x".join(str(n) for n in v)
-    a, b = _num(cell), _num(v)
+def _same(table_value, v) -> bool:
+    """A table cell equals a slice value: numbers as numbers, anything else in the table's
+    form (:func:`flexmpc_ros.studies.table.cell`: a mesh ``[4, 4, 8]`` is ``"4x4x8"``)."""
+    v = cell(v)
+    a, b = _num(table_value), _num(v)
     if a is not None or b is not None:
         return a == b
-    return str(cell) == str(v)
+    return str(table_value) == str(v)
 
 
 def _stable(v) -> bool:

@@ -58,8 +58,9 @@ def _resolve(study: str) -> Path:
 def _fmt(v) -> str:
     """A slice value for a title or file name: numbers in %g, a mesh as ``4x4x8``, anything
     else (a controller name) as it is."""
-    if isinstance(v, (tuple, list)):
-        return "x".join(str(n) for n in v)
+    from flexmpc_ros.studies.table import cell
+
+    v = cell(v)
     return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
 
 

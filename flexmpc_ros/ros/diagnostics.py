@@ -100,9 +100,8 @@ class Diagnostics:
         self.published = 0
 
     def _on_period(self) -> None:
-        if not self.deferred:
-            self.publish()
-        elif self in _DUE:            # a whole period without a control period's slack
+        # deferred and still due from the last period: no control period's slack came
+        if not self.deferred or self in _DUE:
             self.publish()
         else:
             _DUE.append(self)
