@@ -25,6 +25,7 @@ from flexmpc_ros.sim.robustness import (
     CORNER_PRESET,
     NOMINAL_PRESET,
     PRESETS,
+    RIG_PRESET,
     box_corners,
     linear_radius,
     preset_configs,
@@ -211,6 +212,7 @@ def grid_points(levels=3):
 @pytest.mark.parametrize("preset, study, plants", [
     (CORNER_PRESET, "robust_box_corner_tuning", "corners"),
     (BOX_PRESET, "robust_box_box_tuning", "grid"),
+    (RIG_PRESET, "robust_box_rig_tuning", "grid"),
 ])
 def test_preset_is_linearly_stable_where_it_was_chosen_and_its_study_spells_it(preset, study,
                                                                                plants):
@@ -298,7 +300,8 @@ def test_conditions_studies_spell_the_rigs_conditions_and_their_tunings():
 
     files = shipped_studies()
     docs = {name: yaml.safe_load(files[name].read_text()) for name in (
-        "robust_box_conditions", "robust_box_conditions_pid", "robust_box_conditions_box_tuning")}
+        "robust_box_conditions", "robust_box_conditions_pid", "robust_box_conditions_box_tuning",
+        "robust_box_conditions_rig_tuning")}
     for name, doc in docs.items():
         base = doc["base"]
         assert (base["command_delay_steps"], base["encoder_counts_per_turn"],
@@ -307,10 +310,10 @@ def test_conditions_studies_spell_the_rigs_conditions_and_their_tunings():
         assert len(points) == (2 if "mesh" in doc["grid"] else 1) * 3**4, name
         sc = points[0].scenario
         assert sc.plant_mesh in ((4, 4, 8), (8, 8, 16)) and sc.command_delay_steps == 1
-    assert docs["robust_box_conditions_box_tuning"]["base"]["mpc"] == \
-        yaml.safe_load(files["robust_box_box_tuning"].read_text())["base"]["mpc"]
-    assert docs["robust_box_conditions_box_tuning"]["base"]["observer"] == \
-        yaml.safe_load(files["robust_box_box_tuning"].read_text())["base"]["observer"]
+    for tuning in ("box", "rig"):        # the same tuning as the study without the conditions
+        free = yaml.safe_load(files[f"robust_box_{tuning}_tuning"].read_text())["base"]
+        for group in ("mpc", "observer"):
+            assert docs[f"robust_box_conditions_{tuning}_tuning"]["base"][group] == free[group]
     assert docs["robust_box_conditions_pid"]["base"]["pid"] == PidConfig.PRESETS["realtime_delay"]
 
 
@@ -335,3 +338,51 @@ def test_corner_table_and_heatmaps_take_a_mesh_axis_as_the_table_holds_it():
                         (0.8, 1.0, 1.2), ("8x8x16",))
     assert grid.count.tolist() == [[1, 1, 0]] and grid.value[0, 0] == 900.0
     assert _fmt((4, 4, 8)) == "4x4x8"
+
+
+def _scenario_of(argv):
+    from flexmpc_ros.cli import build_parser
+    from flexmpc_ros.commands.simulate import scenario_from_args
+
+    args = build_parser(only=argv[0]).parse_args(argv)
+    return scenario_from_args(args, args._parser)
+
+
+@pytest.mark.parametrize("command", ["simulate", "run"])
+def test_tuning_option_sets_the_presets_mpc_and_observer_for_simulate_and_the_graph(command):
+    from flexmpc_ros.ros.launch.topology import node_parameters
+
+    mpc_cfg, obs_cfg = preset_configs(RIG_PRESET)
+    sc = _scenario_of([command, "--tuning", RIG_PRESET])
+    assert (sc.mpc, sc.observer) == (mpc_cfg, obs_cfg)
+    # --hp and --hc apply on top of the preset
+    sc = _scenario_of([command, "--tuning", RIG_PRESET, "--hp", "155"])
+    assert (sc.mpc.hp, sc.mpc.w_u10, sc.observer) == (155, mpc_cfg.w_u10, obs_cfg)
+    # what the launcher hands the ROS 2 nodes
+    ctrl = node_parameters(sc, "controller", "lockstep")
+    obs = node_parameters(sc, "observer", "realtime")
+    assert ctrl["mpc.w_u10"] == mpc_cfg.w_u10 and ctrl["mpc.hp"] == 155
+    assert obs["observer.convergence_radius"] == obs_cfg.convergence_radius
+    assert obs["observer.u10_noise_std_m"] == obs_cfg.u10_noise_std_m
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--tuning", "fast"], "--tuning must be one of nominal, box_stable, rig_stable"),
+    (["--tuning", RIG_PRESET, "--controller", "pid"], "--controller is pid"),
+    (["--tuning", RIG_PRESET, "--fc", "100"], "tuned for dt_s = 0.001"),
+])
+def test_tuning_option_refuses_an_unknown_preset_the_pid_and_another_period(argv, message,
+                                                                           capsys):
+    with pytest.raises(SystemExit) as exc:
+        _scenario_of(["simulate", *argv])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_tuning_option_help_names_every_preset():
+    from flexmpc_ros.cli import build_parser
+
+    text = " ".join(build_parser(only="simulate")._subparsers._group_actions[0]
+                    .choices["simulate"].format_help().split())
+    for name in PRESETS:
+        assert name in text.split("--tuning", 1)[1], name

@@ -32,6 +32,10 @@ def add_scenario_arguments(p) -> None:
     p.add_argument("--torque-noise", type=float, default=0.0, metavar="STD",
                    help="white torque noise added by the actuator [N m]")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed")
+    p.add_argument("--tuning", default=None, metavar="PRESET",
+                   help="MPC and observer tuning preset at 1 kHz: nominal (the default), "
+                        "box_stable, rig_stable or corner_stable (docs/robustness.md); --hp "
+                        "and --hc apply on top")
 
 
 def scenario_from_args(args, parser):
@@ -46,12 +50,29 @@ def scenario_from_args(args, parser):
             control_dt_s=round(1.0 / args.fc, 9), perturb=tuple(sorted(factors.items())),
             torque_noise_std_nm=args.torque_noise, seed=args.seed,
         )
+        if args.tuning is not None:
+            sc = _with_tuning(sc, args.tuning, parser)
         if sc.controller == "mpc" and (args.hp is not None or args.hc is not None):
             m = sc.mpc_config()
             sc = replace(sc, mpc=replace(m, hp=args.hp or m.hp, hc=args.hc or m.hc))
     except ValueError as exc:
         parser.error(str(exc))
     return sc
+
+
+def _with_tuning(sc, name: str, parser):
+    """``sc`` with the MPC and observer configurations of tuning preset ``name``."""
+    from flexmpc_ros.sim.robustness import PRESETS, preset_configs
+
+    if sc.controller != "mpc":
+        parser.error(f"--tuning sets the MPC and its observer; --controller is {sc.controller}")
+    if name not in PRESETS:
+        parser.error(f"--tuning must be one of {', '.join(PRESETS)}, got {name!r}")
+    try:
+        mpc, observer = preset_configs(name, sc.control_dt_s)
+    except ValueError as exc:
+        parser.error(f"--tuning {name}: {exc}")
+    return replace(sc, mpc=mpc, observer=observer)
 
 
 def run(args) -> int:

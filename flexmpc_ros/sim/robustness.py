@@ -91,6 +91,17 @@ PRESETS = {p.name: p for p in (
         observer=(("convergence_radius", 0.857), ("state_noise_scale", 0.0),
                   ("torque_noise_std_nm", 2.2), ("u10_noise_std_m", 2.4e-4))),
     TuningPreset(
+        "rig_stable",
+        "box_stable with a lighter deflection weight (w_u10 1000 instead of 1425), chosen on "
+        "the box under a rig's conditions (true plant on the 4/4/8 and 8/8/16 meshes, one "
+        "period of command delay, 2^16-count encoder, 1 um u10 noise), where box_stable loses "
+        "two high-gain plants: every point of the box's 3^4 grid stable with and without those "
+        "conditions, nominal row 107 / 283 / 378 ms, 0.11 %; 10 to 12 of the 16 corners settle "
+        "in more than twice the nominal time",
+        mpc=(("w_u10", 1000.0), ("w_dtau", 0.15), ("terminal_r", 490.0)),
+        observer=(("convergence_radius", 0.857), ("state_noise_scale", 0.0),
+                  ("torque_noise_std_nm", 2.2), ("u10_noise_std_m", 2.4e-4))),
+    TuningPreset(
         "corner_stable",
         "chosen on the linear closed loop over the 16 corners only (largest radius below "
         "0.9995, then the shortest nominal settling time): a heavier move weight, a short "
@@ -104,6 +115,7 @@ PRESETS = {p.name: p for p in (
 )}
 NOMINAL_PRESET = "nominal"
 BOX_PRESET = "box_stable"
+RIG_PRESET = "rig_stable"
 CORNER_PRESET = "corner_stable"
 
 
