@@ -375,3 +375,31 @@ def test_realtime_plant_starts_without_a_command_after_first_command_s(ctx):
         assert node.u == 0.0
     finally:
         node.destroy_node()
+
+
+def test_per_period_publishers_keep_a_short_reliable_history(ctx):
+    """Every 1 kHz publisher keeps PUBLISHER_DEPTH messages for its reliable readers: more
+    than the 10 ms a depth of 10 covers, so that a recorder whose middleware threads fall behind
+    gets resends, and at most 100, because a reader's bulk acknowledgement removes that many
+    messages from the writer's history with a linear search each (1000 of them stalled the
+    writing process for about 3 ms every 0.92 s: docs/performance.md, "Acknowledgements")."""
+    from rclpy.qos import HistoryPolicy, ReliabilityPolicy
+
+    from flexmpc_ros.ros.controller_node import MpcNode
+    from flexmpc_ros.ros.observer_node import ObserverNode
+    from flexmpc_ros.ros.plant_node import PlantNode
+    from flexmpc_ros.ros.qos import PUBLISHER_DEPTH
+
+    assert 10 < PUBLISHER_DEPTH <= 100
+    nodes = [PlantNode(context=ctx, start_parameter_services=False),
+             ObserverNode(context=ctx, start_parameter_services=False),
+             MpcNode(context=ctx, start_parameter_services=False)]
+    try:
+        pubs = [nodes[0].pub_meas, nodes[0].pub_state, nodes[1].pub_est, nodes[2].pub_cmd]
+        for pub in pubs:
+            q = pub.qos_profile
+            want = (HistoryPolicy.KEEP_LAST, PUBLISHER_DEPTH, ReliabilityPolicy.RELIABLE)
+            assert (q.history, q.depth, q.reliability) == want, pub.topic_name
+    finally:
+        for n in nodes:
+            n.destroy_node()

@@ -83,11 +83,18 @@ def qos_from_dict(d: Mapping) -> QoSProfile:
 
 
 
-#: History depth of the publishers of the 1 kHz topics: one second of messages, so that a
-#: reliable subscriber that stalls (the recorder, on a loaded machine) gets every message
-#: resent instead of losing what a depth of 10 (10 ms) would have overwritten. Subscribers of
-#: the control path keep the table's depth (they only want the newest).
-PUBLISHER_DEPTH = 1000
+#: History depth of the publishers of the 1 kHz topics: 100 ms of messages, so that a reliable
+#: subscriber whose middleware threads fall behind (the recorder, on a loaded machine) gets
+#: every message resent instead of losing what a depth of 10 (10 ms) would have overwritten;
+#: a slow Python thread behind them is covered by the subscription's own depth. Not deeper:
+#: a reliable reader acknowledges in bulk, when the writer's heartbeat asks it, and Fast DDS
+#: removes the acknowledged messages from the writer's history one by one, each with a linear
+#: search of it. With 1000 messages the recorder acknowledged about 920 at a time, once every
+#: 0.92 s, and that removal took one receive thread of the writing process about 3 ms, during
+#: which the process took no message: 2 to 5 late periods each time in the controller process
+#: (docs/performance.md, "Acknowledgements"). Subscribers of the control path keep the table's
+#: depth (they only want the newest).
+PUBLISHER_DEPTH = 100
 
 
 def pub_qos(topic: str) -> QoSProfile:
