@@ -339,10 +339,12 @@ def _realtime_plant(ctx, first_command_s: float):
     return node, _capture(node, "pub_meas"), _capture(node, "pub_state")
 
 
-def test_realtime_plant_holds_its_run_until_the_first_command_closes_the_loop(ctx):
+def test_realtime_plant_holds_its_run_until_the_loop_keeps_up(ctx):
     """With ``first_command_s`` the realtime plant publishes its resting measurement each
-    period without stepping; the first valid answer to one starts the run at the next tick,
-    which applies it one period old; later answers to pre-run measurements are ignored."""
+    period without stepping; answers to older pre-run measurements (a controller side working
+    off its queue) keep it waiting, the newest answer being the command in force; an answer to
+    the newest measurement starts the run at the next tick, which applies it one period old;
+    an answer to a pre-run measurement after that changes nothing."""
     node, meas, states = _realtime_plant(ctx, first_command_s=30.0)
     try:
         node._begin()
@@ -350,15 +352,37 @@ def test_realtime_plant_holds_its_run_until_the_first_command_closes_the_loop(ct
             node._on_tick()
         assert len(meas) == 3 and not states and node.i == 0 and node.prerun
         assert node._status()[1] == "waiting for the first command"
-        node._on_command(CMD.encode(meas[1].stamp_ns, None, None, [1.5]))
-        node._on_command(CMD.encode(meas[2].stamp_ns, None, None, [-2.0]))   # ignored
-        assert node.n_prerun_answers == 1 and sum(node.counts.values()) == 0
+        node._on_command(CMD.encode(meas[0].stamp_ns, None, None, [1.5]))
+        node._on_command(CMD.encode(meas[1].stamp_ns, None, None, [9.0]))    # clamped to 5
+        node._on_tick()                                  # still behind: one more measurement
+        assert node.prerun and len(meas) == 4 and not states and node.u == 5.0
+        assert node._status()[1] == "waiting for the answer to the newest measurement"
+        node._on_command(CMD.encode(meas[3].stamp_ns, None, None, [-2.0]))   # caught up
+        node._on_command(CMD.encode(meas[2].stamp_ns, None, None, [3.0]))    # older: no
+        assert node.n_prerun_answers == 3 and sum(node.counts.values()) == 0
         node._on_tick()                                  # tick 0 of the run
-        assert not node.prerun and node.i == 1 and len(states) == 1 and len(meas) == 4
-        assert states[0].effort[0] == 1.5                 # the applied torque
+        assert not node.prerun and node.i == 1 and len(states) == 1 and len(meas) == 5
+        assert states[0].effort[0] == -2.0                # the applied torque
         age = states[0].position[-1]                     # crank_command: the command's age
         assert age == pytest.approx(1e-3)
+        node._on_command(CMD.encode(meas[3].stamp_ns, None, None, [4.0]))    # too late
+        assert node.u == -2.0 and node.n_prerun_answers == 4
         assert node.n_watchdog_ticks == 0 and node.n_not_on_time == 0
+    finally:
+        node.destroy_node()
+
+
+def test_realtime_plant_starts_with_the_newest_answer_when_the_loop_never_keeps_up(ctx):
+    node, meas, states = _realtime_plant(ctx, first_command_s=0.01)
+    try:
+        node._begin()
+        node._on_tick()
+        node._on_tick()
+        node._on_command(CMD.encode(meas[0].stamp_ns, None, None, [1.0]))    # one behind
+        assert node.prerun and not states
+        time.sleep(0.02)
+        node._on_tick()                                  # the wait is over: the run starts
+        assert not node.prerun and len(states) == 1 and states[0].effort[0] == 1.0
     finally:
         node.destroy_node()
 

@@ -124,10 +124,10 @@ class PlantNodeConfig:
         "unit": "s", "min": 1e-3, "max": 60.0})
     first_command_s: float = field(default=0.0, metadata={
         "doc": "realtime: before the run, publish the resting measurement every control "
-        "period until a valid command answers one, for at most this long; the run (tick 0, "
-        "which applies that command) starts at the next control instant. 0: the run starts at "
-        "once, with zero torque until the first command", "unit": "s", "min": 0.0,
-        "max": 60.0})
+        "period until a valid command answers the newest one (the controller side keeps up), "
+        "for at most this long; the run (tick 0, which applies that command) starts at the "
+        "next control instant. 0: the run starts at once, with zero torque until the first "
+        "command", "unit": "s", "min": 0.0, "max": 60.0})
     linger_s: float = field(default=0.5, metadata={
         "doc": "at the end, wait at most this long for subscribers to acknowledge the last "
         "messages (reliable QoS)", "unit": "s", "min": 0.0, "max": 60.0})
@@ -238,9 +238,10 @@ class PlantNode(FlexNode):
         self.n_watchdog_ticks = 0
         self.n_overruns = 0
         self.n_not_on_time = 0
-        self.prerun = False                 # realtime: waiting for the first command
+        self.prerun = False                 # realtime: waiting for the loop to close
         self.n_prerun_periods = 0
         self.n_prerun_answers = 0           # answers to pre-run measurements after the first
+        self._prerun_caught_up = False      # a command answered the newest pre-run measurement
         self._prerun_deadline = 0.0
         self.watchdog_active = False
         self.latency = Samples(5000)
@@ -341,9 +342,16 @@ class PlantNode(FlexNode):
             oldest = next(iter(self.stamp_tick), None)
             return self._refuse("stale" if oldest is None or stamp < oldest else "unknown_stamp")
         if tick < 0 and self.cmd_tick is not None:
-            # another answer to a pre-run measurement: the run starts from the first one
+            # another answer to a pre-run measurement: before the run the newest is the
+            # command tick 0 applies; once the run has started it comes too late
             self.n_prerun_answers += 1
+            if self.prerun and stamp > self.cmd_stamp_ns:
+                self.u = math.copysign(min(abs(tau), self.tau_max), tau)
+                self.cmd_stamp_ns = stamp
+                self._prerun_caught_up = self._prerun_caught_up or stamp == self.last_meas_stamp
             return None
+        if tick < 0:
+            self._prerun_caught_up = stamp == self.last_meas_stamp
         if self.cmd_tick is not None and tick <= self.cmd_tick:
             return self._refuse("stale")
         if self.realtime:
@@ -459,22 +467,31 @@ class PlantNode(FlexNode):
 
     def _prerun_tick(self) -> bool:
         """Realtime, before the run: the resting measurement every control period, stamped as
-        answered before tick 0, until a command answers one or ``first_command_s`` passes.
-        True: the run starts at this tick.
+        answered before tick 0, until a command answers the newest of them within its period
+        or ``first_command_s`` passes. True: the run starts at this tick.
 
         The controller side's first answer can take tens of milliseconds (its first
         measurement, its first solve); a run whose clock started with the plant would begin
-        its step response that much late and count the wait in its settling time. At rest with
-        zero torque the plant does not move, so holding its clock until the loop is closed
-        changes nothing but the time origin."""
+        its step response that much late and count the wait in its settling time. Its first
+        answers then work off the measurements queued meanwhile, and a run started by the
+        first of them found its first periods' commands late; so the run starts once an answer
+        to the newest measurement has come, the controller side keeping up. At rest with zero
+        torque the plant does not move, so holding its clock until the loop is closed changes
+        nothing but the time origin."""
         k = self.n_prerun_periods
         if k % self.kc == 0:
-            if self.cmd_tick is not None or time.perf_counter() > self._prerun_deadline:
+            late = time.perf_counter() > self._prerun_deadline
+            if (self.cmd_tick is not None and self._prerun_caught_up) or late:
                 self.prerun = False
                 if self.cmd_tick is None:
                     self.get_logger().warning(
                         f"no command within {self.cfg.first_command_s:g} s: starting the run "
                         f"with {self.cfg.on_missing_command} torque")
+                elif not self._prerun_caught_up:
+                    self.get_logger().warning(
+                        f"no command answered the newest measurement within "
+                        f"{self.cfg.first_command_s:g} s: starting the run with the newest "
+                        "answer")
                 self.t_start_wall = time.perf_counter()
                 return True
             # mapped to tick -kc: its answer is in force at tick 0 with the age of one period
@@ -626,7 +643,8 @@ class PlantNode(FlexNode):
         if self.state == "waiting_start":
             return OK, f"waiting for start ({self.cfg.start})", values
         if self.prerun:
-            return OK, "waiting for the first command", values
+            return OK, ("waiting for the first command" if self.cmd_tick is None
+                        else "waiting for the answer to the newest measurement"), values
         return OK, self.state, values
 
 
