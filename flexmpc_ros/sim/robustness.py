@@ -72,6 +72,11 @@ class TuningPreset:
     observer: tuple[tuple[str, float], ...] | None = None
 
 
+#: The observer of box_stable and rig_stable: a fading-memory Kalman filter that trusts u10
+#: to 240 um and assumes 2.2 N m of torque noise, without independent state noise.
+_FADING_OBSERVER = (("convergence_radius", 0.857), ("state_noise_scale", 0.0),
+                    ("torque_noise_std_nm", 2.2), ("u10_noise_std_m", 2.4e-4))
+
 #: The tuning presets (docs/robustness.md has each one's map over :data:`BOX`).
 PRESETS = {p.name: p for p in (
     TuningPreset(
@@ -88,8 +93,7 @@ PRESETS = {p.name: p for p in (
         "104 / 286 / 360 ms, 0.23 %; 10 of the 16 corners settle in more than twice the "
         "nominal time (up to 6.5 times)",
         mpc=(("w_u10", 1425.0), ("w_dtau", 0.15), ("terminal_r", 490.0)),
-        observer=(("convergence_radius", 0.857), ("state_noise_scale", 0.0),
-                  ("torque_noise_std_nm", 2.2), ("u10_noise_std_m", 2.4e-4))),
+        observer=_FADING_OBSERVER),
     TuningPreset(
         "rig_stable",
         "box_stable with a lighter deflection weight (w_u10 1000 instead of 1425), chosen on "
@@ -99,8 +103,7 @@ PRESETS = {p.name: p for p in (
         "conditions, nominal row 107 / 283 / 378 ms, 0.11 %; 10 to 12 of the 16 corners settle "
         "in more than twice the nominal time",
         mpc=(("w_u10", 1000.0), ("w_dtau", 0.15), ("terminal_r", 490.0)),
-        observer=(("convergence_radius", 0.857), ("state_noise_scale", 0.0),
-                  ("torque_noise_std_nm", 2.2), ("u10_noise_std_m", 2.4e-4))),
+        observer=_FADING_OBSERVER),
     TuningPreset(
         "corner_stable",
         "chosen on the linear closed loop over the 16 corners only (largest radius below "
