@@ -10,6 +10,7 @@ import pytest
 from flexmpc_ros.analysis.plots import plot_runs, plot_series
 from flexmpc_ros.analysis.runs import (
     NoDataError,
+    realtime_metrics,
     reference_step,
     response_series,
     run_label,
@@ -161,6 +162,33 @@ def test_realtime_figures_from_known_counts(tmp_path):
     assert m["messages_lost"] == 4
     assert m["plant_tick_gaps"] == 1  # tick 100 missing on every topic
     assert m["plant_tick_s"] == pytest.approx(1e-3, abs=1e-12)
+
+
+def test_realtime_on_time_at_a_control_period_of_ten_ticks(tmp_path):
+    """At 100 Hz a command is in force from the control instant after its measurement's for a
+    whole period: ages of 10 to 19 ms are on time, a period whose command came one period late
+    (20 to 29 ms) is not."""
+    p = tmp_path / "rt100.mcap"
+    n, t0 = 100, 10**9
+    ages = 1e-3 * (10 + np.arange(n) % 10) + 0.2e-3 * np.sin(np.arange(n))
+    ages[:10] = np.nan                                   # start-up: no command applied yet
+    ages[40:50] += 10e-3                                 # that period's command came late
+    with BagWriter(p) as bag:
+        bag.add_topic(topics.APPLIED_COMMAND, topics.JOINT_STATE)
+        bag.add_run_metadata({"controller": "mpc", "fc_hz": 100.0, "mode": "realtime"})
+        for k in range(n):
+            ns = t0 + k * MS
+            bag.write(topics.APPLIED_COMMAND, messages.joint_state(
+                ns, topics.COMMAND_NAMES, [ages[k]], effort=[0.0]), ns + 70_000)
+            if k % 10 == 0:
+                bag.write(topics.TORQUE_COMMAND, messages.joint_state(
+                    ns, topics.COMMAND_NAMES, effort=[0.0]),
+                    ns + {20: 5 * MS, 30: 12 * MS}.get(k, 3 * MS // 10))   # 12 ms: too late
+    m = realtime_metrics(read_run(p))
+    assert m["control_period_s"] == pytest.approx(0.01) and m["plant_tick_s"] == pytest.approx(1e-3)
+    assert m["ticks_counted"] == 90 and m["startup_ticks_without_command"] == 10
+    assert abs(m["on_time_fraction"] - 80 / 90) <= TOL["fraction"]
+    assert (m["late_commands"], m["late_commands_source"]) == (1, "recorder_latency")
 
 
 def test_realtime_late_commands_prefer_plant_diagnostics(tmp_path):

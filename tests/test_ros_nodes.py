@@ -329,14 +329,40 @@ def test_deferred_statuses_go_out_in_the_slack_one_per_period_or_from_the_next_t
             n.destroy_node()
 
 
-def _realtime_plant(ctx, first_command_s: float):
+def _realtime_plant(ctx, first_command_s: float, control_dt_s: float = 1e-3):
     """A realtime plant started by trigger, with its measurements and states captured."""
     from flexmpc_ros.ros.plant_node import PlantNode
 
     node = PlantNode(context=ctx, start_parameter_services=False, parameter_overrides=[
         Parameter("mode", value="realtime"), Parameter("start", value="trigger"),
-        Parameter("first_command_s", value=first_command_s)])
+        Parameter("first_command_s", value=first_command_s),
+        Parameter("control_dt_s", value=control_dt_s)])
     return node, _capture(node, "pub_meas"), _capture(node, "pub_state")
+
+
+def test_realtime_plant_applies_a_command_from_the_next_control_instant(ctx):
+    """At 100 Hz (10 plant ticks per control period) a command that arrives right after its
+    measurement takes effect at the next control instant, one control period after the
+    measurement, as the observer (input_delay_steps = 1) and the MPC (delay_steps = 1) are
+    told; applied from the next tick instead, the MPC of the realtime graph at 100 Hz went
+    unstable (overshoot 9.6 %)."""
+    node, meas, states = _realtime_plant(ctx, first_command_s=0.0, control_dt_s=0.01)
+    try:
+        node._begin()
+        node._on_tick()                                  # tick 0: a measurement
+        assert len(meas) == 1 and states[0].effort[0] == 0.0
+        node._on_command(CMD.encode(meas[0].stamp_ns, None, None, [2.0]))
+        for _ in range(9):                               # ticks 1-9: the previous torque
+            node._on_tick()
+        assert len(meas) == 1 and [st.effort[0] for st in states] == [0.0] * 10
+        node._on_command(CMD.encode(meas[0].stamp_ns - 1, None, None, [4.0]))   # older
+        node._on_tick()                                  # tick 10: the next instant
+        assert len(meas) == 2 and states[10].effort[0] == 2.0
+        assert meas[1].effort[0] == 2.0                  # the torque in force it reports
+        assert states[10].position[-1] == pytest.approx(0.01)   # the command's age
+        assert node.n_not_on_time == 0 and node.n_late == 0
+    finally:
+        node.destroy_node()
 
 
 def test_realtime_plant_holds_its_run_until_the_loop_keeps_up(ctx):

@@ -14,19 +14,22 @@ of the ``/flexmpc/applied_command`` stamps) and the control period ``Ts`` (metad
 else ``1 / fc_hz``, else ``h``):
 
 ``on_time_fraction``
-    Fraction of plant ticks whose applied command answers a measurement at most one control
-    period old: ``age_s <= Ts + on_time_tol_ticks * h`` (``age_s`` = the applied_command's
-    position; default tolerance half a tick, so "one period" survives wall-clock jitter). NaN
-    ages (no command yet) count as not on time, except the ticks before the first command ever
-    applied (start-up), which are not counted.
+    Fraction of plant ticks whose applied command answers the measurement of the control
+    instant before the current period's: a command takes effect at the control instant after
+    its measurement's and holds for a period, so its age runs from ``Ts`` to ``2 Ts - h``;
+    on time is ``age_s <= 2 Ts - h + on_time_tol_ticks * h`` (``age_s`` = the applied_command's
+    position; at 1 kHz ``age_s <= h + on_time_tol_ticks * h``; default tolerance half a tick,
+    so "one period" survives wall-clock jitter). NaN ages (no command yet) count as not on
+    time, except the ticks before the first command ever applied (start-up), which are not
+    counted.
 ``latency_median_us``, ``latency_p99_us``
     ``log_time - header.stamp`` of ``/flexmpc/torque_command``: from the plant's measurement
     tick (the command carries its stamp) to the recorder's receipt of the command [us].
 ``late_commands``
     The plant's own count (last ``late_commands`` value in a ``/diagnostics`` status whose name
     contains ``plant``) when present; otherwise the number of torque commands whose latency
-    exceeds one plant tick (they reached the recorder after the tick that should have applied
-    them). ``late_commands_source`` says which.
+    exceeds one control period (they reached the recorder after the control instant that
+    should have applied them). ``late_commands_source`` says which.
 ``messages_lost``
     ``max(holes, reported)``: ``holes`` = over the per-tick topics (measurement, plant_state,
     applied_command), the ticks seen on any of them but missing on that one; ``reported`` = the
@@ -234,7 +237,8 @@ def realtime_metrics(run: RunData, *, on_time_tol_ticks: float = 0.5) -> dict:
         finite = np.flatnonzero(np.isfinite(age))
         if finite.size:
             counted = age[finite[0]:]
-            on_time = np.isfinite(counted) & (counted <= ts_s + on_time_tol_ticks * tick_s)
+            limit = 2.0 * ts_s - tick_s + on_time_tol_ticks * tick_s
+            on_time = np.isfinite(counted) & (counted <= limit)
             out["on_time_fraction"] = float(np.mean(on_time))
             out["ticks_counted"] = int(counted.size)
             out["startup_ticks_without_command"] = int(finite[0])
@@ -267,7 +271,7 @@ def realtime_metrics(run: RunData, *, on_time_tol_ticks: float = 0.5) -> dict:
         out["latency_p99_us"] = float(np.percentile(lat_us, 99.0))
         out["latency_max_us"] = float(np.max(lat_us))
         late_recorder = (
-            int(np.count_nonzero(lat_us > tick_s * 1e6)) if tick_s is not None else None
+            int(np.count_nonzero(lat_us > ts_s * 1e6)) if ts_s is not None else None
         )
     else:
         out["latency_median_us"] = out["latency_p99_us"] = out["latency_max_us"] = None

@@ -18,8 +18,8 @@ before this one (the first measurement predicts with zero torque). In ``lockstep
 applies each command in its own period (``input_delay_steps = 0``); if the command has not
 arrived yet when the next measurement does (two topics, no ordering between them), the
 measurement waits for it up to ``sync_timeout_s`` (then the newest command known is used and a
-sync miss counted). In ``realtime`` the plant applies a command from its next tick on, so
-``input_delay_steps = 1`` matches it; nothing waits there.
+sync miss counted). In ``realtime`` the plant applies a command from the next control instant
+on, so ``input_delay_steps = 1`` matches it; nothing waits there.
 
 Start (``realtime``, ``acquire``): the first valid measurement sets the prior's crank angle, so
 that an observer started beside a running plant (a restart after a crash) does not begin at q0

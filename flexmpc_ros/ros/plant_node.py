@@ -23,12 +23,14 @@ Modes (parameter ``mode``, read-only):
     torque or holds the last one (``on_missing_command``) and goes on. Results equal the
     in-process simulation whatever the machine's load.
 ``realtime``
-    A 1 kHz wall-clock timer; each tick applies the newest valid command (zero-order hold),
+    A 1 kHz wall-clock timer; each tick applies the command in force (zero-order hold),
     publishes (at control instants) the measurement stamped with the tick's wall time, and
-    integrates one period. A command arriving after the tick that should have applied it is
-    *late*. If the newest command answers a measurement older than ``watchdog_s`` (default
-    five control periods), the watchdog applies zero torque (or holds, ``on_missing_command``)
-    and reports ERROR.
+    integrates one period. A valid command takes effect at the control instant after the
+    measurement it answers (at 1 kHz the next tick): one control period of delay, which the
+    observer (``input_delay_steps = 1``) and the MPC (``delay_steps = 1``) are told of. A
+    command arriving after the instant that should have applied it is *late*. If the newest
+    command answers a measurement older than ``watchdog_s`` (default five control periods),
+    the watchdog applies zero torque (or holds, ``on_missing_command``) and reports ERROR.
     ``crank_command``'s position is the age of the measurement the applied command answers,
     counted in plant periods (``(i - j) * 1 ms``), so that timer jitter does not blur "one
     period old"; its velocity is that command's measurement-to-command latency as the plant
@@ -217,6 +219,7 @@ class PlantNode(FlexNode):
         self.cmd_tick: int | None = None    # tick of the measurement the held command answers
         self.cmd_stamp_ns: int | None = None
         self.cmd_latency_s = math.nan       # realtime: receipt time - stamp of the held command
+        self._next_cmd = None               # realtime: (tau, tick, stamp) from the next instant
         self.last_cmd_stamp_s = math.nan    # lockstep: for the applied command's age
         self.waiting_stamp: int | None = None
         self.wait_deadline = 0.0
@@ -354,6 +357,8 @@ class PlantNode(FlexNode):
             self._prerun_caught_up = stamp == self.last_meas_stamp
         if self.cmd_tick is not None and tick <= self.cmd_tick:
             return self._refuse("stale")
+        if self._next_cmd is not None and tick < self._next_cmd[1]:
+            return self._refuse("stale")
         if self.realtime:
             if (self.last_meas_tick - tick) * self.dt_s > self.cfg.max_command_age_s + 1e-12:
                 return self._refuse("stale")
@@ -368,9 +373,10 @@ class PlantNode(FlexNode):
             self.latency.add(self.cmd_latency_s)
             if self.i > tick + self.kc:  # the tick that should have applied it is past
                 self.n_late += 1
-            self.u = tau
-            self.cmd_tick = tick
-            self.cmd_stamp_ns = stamp
+            if tick < 0:                 # before the run: in force at tick 0
+                self.u, self.cmd_tick, self.cmd_stamp_ns = tau, tick, stamp
+            else:                        # from the next control instant (_on_tick)
+                self._next_cmd = (tau, tick, stamp)
             return None
         self.n_accepted += 1
         self.u = tau
@@ -511,6 +517,11 @@ class PlantNode(FlexNode):
         self.prev_tick_wall = now
         stamp = wall_ns()
         i = self.i
+        if i % self.kc == 0 and self._next_cmd is not None:
+            # a command takes effect at a control instant, one control period after the
+            # measurement it answers (the delay the observer and the MPC are told of)
+            self.u, self.cmd_tick, self.cmd_stamp_ns = self._next_cmd
+            self._next_cmd = None
         # the command in force, or the watchdog's
         age = math.nan
         if self.cmd_tick is not None:

@@ -424,7 +424,8 @@ def realtime_graph_scenario(scenario: Scenario, keep_mpc_delay: bool = False,
                             keep_pid: bool = False) -> Scenario:
     """The scenario as the realtime ROS 2 graph runs it.
 
-    The realtime plant applies a command from its next tick: one period of transport delay.
+    The realtime plant applies a command from the control instant after its measurement's:
+    one control period of transport delay.
     The MPC is told so (``delay_steps = 1``), and a PID left at its default tuning, unstable
     with that delay, gets the delay-robust one (:func:`realtime_pid_config`).
 

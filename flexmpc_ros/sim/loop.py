@@ -15,7 +15,7 @@ One control period k, the measurement ``y_k`` stamped ``t_k``::
     ObserverStep.note_command(t_k, u(t_k)) the command answering y_k, kept by its stamp
 
 ``d`` is the input delay in periods (0: the plant applies the answer to ``y_k`` within period
-k, as in process and in lockstep; 1: from its next tick, as in realtime).
+k, as in process and in lockstep; 1: from the next control instant, as in realtime).
 """
 from __future__ import annotations
 
