@@ -480,8 +480,8 @@ class PlantNode(FlexNode):
         measurement, its first solve); a run whose clock started with the plant would begin
         its step response that much late and count the wait in its settling time. Its first
         answers then work off the measurements queued meanwhile, and a run started by the
-        first of them found its first periods' commands late; so the run starts once an answer
-        to the newest measurement has come, the controller side keeping up. At rest with zero
+        first of them would get its first periods' commands late; so the run starts once an
+        answer to the newest measurement has come, the controller side keeping up. At rest with zero
         torque the plant does not move, so holding its clock until the loop is closed changes
         nothing but the time origin."""
         k = self.n_prerun_periods
