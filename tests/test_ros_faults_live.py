@@ -619,7 +619,7 @@ def test_valid_limit_changes_take_effect_at_the_next_step_without_a_glitch(bad_i
 
 # ---------------------------------------------------------------------- recorder: disk full
 def test_disk_full_recorder_says_so_exits_nonzero_and_the_loop_runs_on(tmp_path, realtime_host):
-    """The recording may grow by 64 kB more (RLIMIT_FSIZE of the recorder process, as a full
+    """The recording may grow by 160 KiB more (RLIMIT_FSIZE of the recorder process, as a full
     disk): the recorder reports ERROR and exits 1, the control loop (PID graph) runs to its
     end, the run then fails naming the recorder, and the file reads back up to the failure."""
     sc = Scenario(controller="pid", duration_s=2.5)

@@ -25,7 +25,7 @@ the launcher's run loop meanwhile (so a killed node is replaced before the launc
   limit with min > max): each must be refused with a reason, and the run goes on;
 - ``retune``: valid limits of the MPC set at run time, then a reference step: the new limits
   must bound the move; the old values are set again after ``down_s``;
-- ``disk-full``: the recorder's file may grow by 64 KiB more (RLIMIT_FSIZE): the recorder must
+- ``disk-full``: the recorder's file may grow by 160 KiB more (RLIMIT_FSIZE): the recorder must
   say so and exit nonzero while the rest of the graph runs on;
 - ``kill-plant`` (programmatic only: the run then fails): SIGKILL to the plant, then the CPU
   use of the observer and controller over ``cpu_window_s`` is measured from

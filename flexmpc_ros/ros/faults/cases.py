@@ -31,8 +31,11 @@ BAD_PARAMETERS = ({"mpc.w_u10": -1.0}, {"mpc.hc": 80}, {"mpc.hp": 10}, {"mode": 
 #: ``retune``: a valid run-time change of the MPC's limits, then a reference step to show it
 RETUNE = {"mpc.tau_max_nm": 1.0, "mpc.dtau_max_nm": 0.25}
 RETUNE_STEP_RAD = 0.2
-#: ``disk-full``: what the recording may still grow by (RLIMIT_FSIZE of the recorder process)
-DISK_FULL_MARGIN_BYTES = 64 * 1024
+#: ``disk-full``: what the recording may still grow by (RLIMIT_FSIZE of the recorder process).
+#: The recorder flushes a chunk every 0.1 s (~34 KB for the 1 kHz graph) and a flush can land
+#: between reading the file's size and setting the limit, so the margin holds several chunks:
+#: the file then always keeps data written after the fault before the writes fail.
+DISK_FULL_MARGIN_BYTES = 160 * 1024
 
 
 @dataclass(frozen=True, kw_only=True)
