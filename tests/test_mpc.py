@@ -33,6 +33,7 @@ TOL = {
     "soft_u10_rel": 2e-2,  # closed-loop |u10| above a feasible soft limit, relative
     "slack_match_rad": 1e-4,  # reported slack vs largest predicted violation
     "same_solution_nm": 1e-6,  # two controllers solving the same QP
+    "same_solution_y": 1e-5,  # their predictions over the horizon [rad, m]
     "terminal_rel": 1e-6,  # terminal weight vs scipy's DARE on the toy (regularization 1e-12)
     "psd_rel": 1e-12,  # smallest eigenvalue of a PSD weight, relative to the largest
     "lqr_gain_nm": 1e-5,  # first move with the terminal cost vs the infinite-horizon LQR
@@ -415,7 +416,49 @@ def test_non_finite_inputs_fall_back_safely(x, r, u_prev):
     move = np.clip(good.dtau_plan_nm[1], -0.1, 0.1)
     assert res.tau_nm == pytest.approx(good.tau_nm + move, abs=TOL["limit_nm"])
     assert np.all(np.isnan(res.y_pred))
-    assert not ctrl.step(np.zeros(4), 0.5).fallback  # and it recovers
+    # it recovers, with nothing of the bad input left in the QP: the next step is the one of
+    # a controller that never saw it
+    twin = MpcController(toy_system(), toy_config(dtau_max_nm=0.1))
+    twin.step(np.zeros(4), 0.5)
+    x = np.array([0.0, 0.0, 2e-5, 0.0])
+    after = ctrl.step(x, 0.5, u_prev_nm=good.tau_nm)
+    expected = twin.step(x, 0.5, u_prev_nm=good.tau_nm)
+    assert not after.fallback
+    assert after.tau_nm == expected.tau_nm
+    np.testing.assert_array_equal(after.y_pred, expected.y_pred)
+
+
+def test_a_non_finite_solution_falls_back_and_restarts_the_solver(monkeypatch):
+    ctrl = MpcController(toy_system(), toy_config(dtau_max_nm=0.1))
+    twin = MpcController(toy_system(), toy_config(dtau_max_nm=0.1))
+    x = np.array([0.0, 0.0, 2e-5, 0.0])
+    good = ctrl.step(x, 0.5)
+    twin.step(x, 0.5)
+    backend = ctrl._solver
+    solve, reset = backend.solve, backend.reset_warm_start
+    resets = []
+
+    def nan_solution():
+        status_val, status, iters, sol = solve()
+        return status_val, status, iters, np.full_like(sol, np.nan)
+
+    monkeypatch.setattr(backend, "solve", nan_solution)
+    monkeypatch.setattr(backend, "reset_warm_start", lambda: (resets.append(1), reset()))
+    res = ctrl.step(x, 0.5, u_prev_nm=good.tau_nm)
+    assert res.fallback and res.status == "solved, but the solution is not finite"
+    assert resets == [1] and ctrl.n_fallbacks == 1
+    move = np.clip(good.dtau_plan_nm[1], -0.1, 0.1)
+    assert res.tau_nm == pytest.approx(good.tau_nm + move, abs=TOL["limit_nm"])
+    assert np.all(np.isfinite(res.y_pred))            # the shifted plan's prediction
+    monkeypatch.setattr(backend, "solve", solve)
+    # the next solve starts cold but finds the twin's solution, and its prediction holds no
+    # trace of the non-finite one
+    after = ctrl.step(x, 0.5, u_prev_nm=res.tau_nm)
+    expected = twin.step(x, 0.5, u_prev_nm=res.tau_nm)
+    assert not after.fallback
+    assert after.tau_nm == pytest.approx(expected.tau_nm, abs=TOL["same_solution_nm"])
+    np.testing.assert_allclose(after.y_pred, expected.y_pred, rtol=0,
+                               atol=TOL["same_solution_y"])
 
 
 def test_wrong_sizes_raise():

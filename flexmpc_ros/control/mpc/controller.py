@@ -16,7 +16,7 @@ from flexmpc_ros.control.mpc.backend import (
 )
 from flexmpc_ros.control.mpc.config import LIMIT_FIELDS, SOLVER_FIELDS, WEIGHT_FIELDS, MpcConfig
 from flexmpc_ros.control.mpc.prediction import PredictionMaps, prediction_maps
-from flexmpc_ros.control.mpc.qp import CondensedQp, assemble_qp_vectors, plan_outputs
+from flexmpc_ros.control.mpc.qp import CondensedQp, assemble_qp_vectors, plan_moves
 from flexmpc_ros.control.mpc.terminal import TerminalCost
 from flexmpc_ros.model.linear import LinearSystem
 
@@ -32,6 +32,8 @@ class MpcResult:
     y_pred : ndarray, shape ``(hp, noutputs)``
         Predicted outputs :math:`\\hat y(k+1|k) \\dots \\hat y(k+H_p|k)` for the plan
         (columns in the order of ``sys.output_names``); NaN when no plan was computed.
+        Computed when first read: a control loop that never reads it does not pay for the
+        ``hp x noutputs`` product in its period.
     dtau_plan_nm : ndarray, shape ``(hc,)``
         Torque moves of the plan in force (the fallback's shifted plan after a failure) [N m].
     status : str
@@ -53,7 +55,8 @@ class MpcResult:
     """
 
     tau_nm: float
-    y_pred: np.ndarray
+    #: the prediction, or None until first read
+    _y_pred: np.ndarray | None
     dtau_plan_nm: np.ndarray
     status: str
     iterations: int
@@ -63,6 +66,15 @@ class MpcResult:
     slack_q_rad: float
     slack_u10_m: float
     safe_stop_required: bool
+    #: what ``y_pred`` is computed from: ``(Yz, z_head, shape)``, ``y = Yz @ z_head``
+    _y_from: tuple | None = None
+
+    @property
+    def y_pred(self) -> np.ndarray:
+        if self._y_pred is None:
+            Yz, z_head, shape = self._y_from
+            self._y_pred = (Yz @ z_head).reshape(shape)
+        return self._y_pred
 
 
 class MpcController:
@@ -359,9 +371,7 @@ class MpcController:
                                  f"{first_range_nm!r}")
             rng = (a_lo, a_hi)
         self.n_steps += 1
-        # one reduction, not ndarray.sum's wrapper (a sum that overflows counts as non-finite)
-        if not (math.isfinite(r) and math.isfinite(u_prev)
-                and math.isfinite(np.add.reduce(x))):
+        if not (math.isfinite(r) and math.isfinite(u_prev)):
             self.n_invalid_inputs += 1
             if not math.isfinite(u_prev):
                 u_prev = self._u_last
@@ -376,8 +386,11 @@ class MpcController:
         z[nx] = u_prev
         z[-1] = r
         qv, lo, up = qp.qv, qp.l, qp.u
-        assemble_qp_vectors(qp.Gz, z, qp.kb, qp.u0, qp.l0, qp.FsE, qp.lsE, qp.usE, qp.soft0,
-                            u_prev, qp.qv_head, lo, up)
+        # the assembly also checks x: a non-finite estimate leaves the QP's vectors unchanged
+        if not assemble_qp_vectors(qp.Gz, z, qp.kb, qp.u0, qp.l0, qp.FsE, qp.lsE, qp.usE,
+                                   qp.soft0, u_prev, qp.qv_head, lo, up):
+            self.n_invalid_inputs += 1
+            return self._fallback(u_prev, "invalid input", 0, 0.0, False, rng)
         tmax, dmax = qp.tau_max, qp.dtau_max
         # first move: if tau_prev is further than dtau_max outside the limits, let it return
         # straight to the nearest limit (the box row of dtau_0 widens)
@@ -395,17 +408,17 @@ class MpcController:
         status_val, status, iters, sol = self._solver.solve()
         solve_time = time.perf_counter() - t0
 
-        finite = math.isfinite(np.add.reduce(sol))
-        if err or status_val not in SOLVED or not finite:
+        # the plan's moves, None if the solution is not finite (v goes into z for y_pred)
+        du = plan_moves(qp.M, sol, z, nx + 1)
+        if err or status_val not in SOLVED or du is None:
             if err:
                 status = f"update rejected (OSQP error {err})"
-            if not finite:
+            if du is None:
+                if not err and status_val in SOLVED:
+                    status = f"{status}, but the solution is not finite"
                 self._solver.reset_warm_start()
             return self._fallback(u_prev, status, iters, solve_time, True, rng)
 
-        v = sol[:hc]
-        z[nx + 1: nx + 1 + hc] = v
-        du, y_pred = plan_outputs(qp.M, v, qp.Yz, z, z.shape[0] - 1)
         if qp.m0:
             du[0] -= u_prev
         du.flags.writeable = False                    # shared by the result and the plan
@@ -420,8 +433,8 @@ class MpcController:
         sq = max(float(sol[qp.jq]) * qp.sq_scale, 0.0) if qp.has_q else 0.0
         su = max(float(sol[qp.ju]) * qp.su_scale, 0.0) if qp.has_u else 0.0
         smax = max(sq, su / self._cfg.u10_max_m) if qp.has_u else sq
-        return MpcResult(tau, y_pred.reshape(qp.hp, self._np), du, status, iters,
-                         solve_time, False, smax, sq, su, False)
+        return MpcResult(tau, None, du, status, iters, solve_time, False, smax, sq, su, False,
+                         (qp.Yz, z[:-1].copy(), (qp.hp, self._np)))
 
     def _first_limits(self, u_prev: float, rng: tuple[float, float] | None = None):
         """Range of this period's torque: within dtau_max of ``u_prev`` and tau_max (the

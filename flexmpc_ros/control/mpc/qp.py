@@ -84,7 +84,14 @@ def assemble_qp_vectors(Gz, z, kb, u0, l0, FsE, lsE, usE, soft0, u_prev, qv_head
     operations cost more in call overhead than in arithmetic).
 
     ``qv_head = Gz z``; the input and move box rows ``lo, up[:2 hc] = kb u_prev + (l0, u0)``;
-    the soft-constraint rows ``lo, up[soft0:] = (lsE, usE) - FsE z[:ns]``."""
+    the soft-constraint rows ``lo, up[soft0:] = (lsE, usE) - FsE z[:ns]``. Returns False, and
+    leaves the vectors as they were, if ``z`` is not finite (one sum: a sum that overflows
+    counts as non-finite, the safe side)."""
+    total = 0.0
+    for j in range(z.shape[0]):
+        total += z[j]
+    if not math.isfinite(total):
+        return False
     for i in range(Gz.shape[0]):
         s = 0.0
         for j in range(Gz.shape[1]):
@@ -100,24 +107,29 @@ def assemble_qp_vectors(Gz, z, kb, u0, l0, FsE, lsE, usE, soft0, u_prev, qv_head
             s += FsE[i, j] * z[j]
         lo[soft0 + i] = lsE[i] - s
         up[soft0 + i] = usE[i] - s
+    return True
 
 
 @numba.njit(cache=True, nogil=True)
-def plan_outputs(M, v, Yz, z, n_head):
-    """The plan's torque moves ``M v`` and its predicted outputs ``Yz z[:n_head]``."""
+def plan_moves(M, sol, z, v0):
+    """The plan's torque moves ``M v`` of the QP solution ``sol`` (``v = sol[:hc]``, ``hc =
+    M.shape[1]``), with ``v`` written into the work vector ``z[v0:v0 + hc]``; None, and ``z``
+    left as it was, if ``sol`` is not finite (one sum, as in :func:`assemble_qp_vectors`)."""
+    total = 0.0
+    for j in range(sol.shape[0]):
+        total += sol[j]
+    if not math.isfinite(total):
+        return None
+    hc = M.shape[1]
     du = np.empty(M.shape[0])
     for i in range(M.shape[0]):
         s = 0.0
-        for j in range(v.shape[0]):
-            s += M[i, j] * v[j]
+        for j in range(hc):
+            s += M[i, j] * sol[j]
         du[i] = s
-    y = np.empty(Yz.shape[0])
-    for i in range(Yz.shape[0]):
-        s = 0.0
-        for j in range(n_head):
-            s += Yz[i, j] * z[j]
-        y[i] = s
-    return du, y
+    for j in range(hc):
+        z[v0 + j] = sol[j]
+    return du
 
 
 class CondensedQp:
@@ -283,7 +295,7 @@ class CondensedQp:
         assemble_qp_vectors(self.Gz, z, self.kb, self.u0, self.l0, self.FsE,
                              self.lsE, self.usE, self.soft0, 0.0, np.zeros(hc),
                              np.zeros(self.n_rows), np.zeros(self.n_rows))
-        plan_outputs(self.M, np.zeros(hc), self.Yz, z, z.shape[0] - 1)
+        plan_moves(self.M, np.zeros(nv), z.copy(), ns)
         Pd = np.zeros((nv, nv))
         Pd[:hc, :hc] = Pm
         if has_q:
