@@ -228,7 +228,7 @@ def test_output_disturbance_skips_integrating_output():
 # --- bad input ---------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("bad", ["y_nan", "y_inf", "u_nan"])
+@pytest.mark.parametrize("bad", ["y_nan", "y_inf", "u_nan", "u_array_inf"])
 def test_non_finite_input_predicts_only(bad):
     sys = rigid_flexible_toy()
     obs = KalmanObserver(sys)
@@ -239,10 +239,14 @@ def test_non_finite_input_predicts_only(bad):
         y[1] = math.nan
     elif bad == "y_inf":
         y[0] = math.inf
-    else:
+    elif bad == "u_nan":
         u = math.nan
+    else:
+        u = np.array([math.inf])
     out = obs.step(y, u)
-    u_used = 0.0 if bad == "u_nan" else u
+    u_used = 0.0 if bad.startswith("u_") else u
+    if bad == "u_array_inf":
+        assert u[0] == math.inf                   # the caller's array is left as it was
     assert np.allclose(out, sys.A @ x + sys.B[:, 0] * u_used, rtol=0, atol=TOL["exact"])
     assert np.all(np.isfinite(out)) and np.all(np.isfinite(obs.x_hat))
     assert obs.last_step_predict_only and obs.n_predict_only == 1

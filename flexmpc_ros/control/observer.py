@@ -152,10 +152,22 @@ def _kalman_update(A, B, C, D, L, x, u, y, use_y, from_prior, x_out, innov):
     call overhead than in arithmetic). Returns 0: corrected with ``y``; 1: predict only; 2:
     the prediction is not finite (``x_out`` untouched).
 
-    ``from_prior``: ``x`` is already the prior (the first step after a reset)."""
+    ``from_prior``: ``x`` is already the prior (the first step after a reset). A non-finite
+    entry of ``u`` makes the input zero (written into ``u``) and the step predict only; a
+    non-finite entry of ``y`` makes it predict only."""
     n = x.shape[0]
     m = u.shape[0]
     p = innov.shape[0]
+    for j in range(m):
+        if not math.isfinite(u[j]):
+            u[:] = 0.0
+            use_y = False
+            break
+    if use_y:
+        for i in range(p):
+            if not math.isfinite(y[i]):
+                use_y = False
+                break
     prior = np.empty(n)
     if from_prior:
         prior[:] = x
@@ -199,12 +211,6 @@ def warm_up() -> None:
     z = np.zeros((2, 2))
     _kalman_update(z, z[:, :1].copy(), z.copy(), z[:, :1].copy(), z.copy(), np.zeros(2),
                    np.zeros(1), np.zeros(2), True, False, np.empty(2), np.empty(2))
-
-
-def _finite(v: np.ndarray) -> bool:
-    # One reduction instead of np.isfinite(...).all(): about 5 times faster on short vectors.
-    # A sum that overflows counts as non-finite too, which is the safe side here.
-    return math.isfinite(float(np.add.reduce(v)))
 
 
 def _unobservable_at_one(A: np.ndarray, C: np.ndarray) -> bool:
@@ -399,7 +405,8 @@ class KalmanObserver:
         m = self._m
         if m == 1 and type(u_prev) is float:        # the common case, without conversions
             return np.array((u_prev,))
-        u = np.asarray(u_prev, dtype=float).reshape(-1) if np.ndim(u_prev) <= 1 else None
+        # a copy: the kernel zeroes a non-finite input in place
+        u = np.array(u_prev, dtype=float).reshape(-1) if np.ndim(u_prev) <= 1 else None
         if u is None or u.shape[0] != m:
             raise ValueError(f"u_prev must be a scalar or shape ({m},), got {np.shape(u_prev)}")
         return u
@@ -432,11 +439,7 @@ class KalmanObserver:
         y = np.asarray(y, dtype=float)
         if y.shape != (self._p,):
             raise ValueError(f"y must have shape ({self._p},), got {y.shape}")
-        u = self._input(u_prev)
-        u_ok = _finite(u)
-        if not u_ok:
-            u = np.zeros_like(u)
-        return self._advance(u, y if u_ok and _finite(y) else None)
+        return self._advance(self._input(u_prev), y)   # the kernel checks both for finiteness
 
     def step_predict_only(self, u_prev) -> np.ndarray:
         """One period without a measurement (stale or lost): :math:`\\hat x(k|k-1)`.
@@ -451,10 +454,7 @@ class KalmanObserver:
         ndarray, shape ``(nstates,)``
             The predicted estimate (a copy); counted in ``n_predict_only``.
         """
-        u = self._input(u_prev)
-        if not _finite(u):
-            u = np.zeros_like(u)
-        return self._advance(u, None)
+        return self._advance(self._input(u_prev), None)
 
     def _advance(self, u: np.ndarray, y: np.ndarray | None) -> np.ndarray:
         x_new = np.empty(self._x.shape[0])
