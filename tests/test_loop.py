@@ -314,3 +314,24 @@ def test_a_command_delay_applies_each_answer_one_period_later_and_tells_observer
     assert r.metrics["stable"] and r.metrics["settle_0p02mm_ms"] < 1000
     with pytest.raises(ValueError, match="command_delay_steps"):
         Scenario(command_delay_steps=2)
+
+
+def test_simulate_stops_at_a_plant_fault_with_every_log_at_its_full_length():
+    # a 2.95 rad step drives the crank into the linkage's dead point (near 2.85 rad)
+    sc = Scenario(step_rad=2.95, duration_s=1.5)
+    res = simulate(sc)
+    assert res.fault is not None and "dead point" in res.fault
+    assert res.metrics["stable"] is False
+    N, K = sc.n_plant_steps, 1500
+    n = int(np.isfinite(res.q_rad).sum())          # samples up to the last valid state
+    assert 1 < n < N
+    assert res.x.shape[0] == res.outputs.shape[0] == res.tau_nm.shape[0] == N + 1
+    assert np.all(np.isfinite(res.x[:n])) and np.all(np.isnan(res.x[n:]))
+    assert np.all(np.isnan(res.outputs[n:])) and len(res.charts) == n
+    # the torque of the last valid period repeats once, nothing is applied after it
+    assert res.tau_nm[n - 1] == res.tau_nm[n - 2] and np.all(res.tau_nm[n:] == 0.0)
+    assert res.tau_cmd_nm.shape == res.t_ctrl_s.shape == res.qp_iterations.shape == (K,)
+    # the command of the failing period was computed: n - 1 plant steps, n control periods
+    assert res.x_hat.shape[0] == K and len(res.qp_status) == n
+    assert np.all(res.x_hat[n:] == 0.0) and np.all(res.tau_cmd_nm[n:] == 0.0)
+    assert res.tau_cmd_nm[n - 1] != 0.0 and res.qp_iterations.dtype.kind == "i"

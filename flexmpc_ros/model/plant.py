@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -31,11 +32,10 @@ class ChartSwitchRecord:
     energy_target_j: float
 
 
-@dataclass(frozen=True)
-class PlantSnapshot:
+class PlantSnapshot(NamedTuple):
     """The plant's true state at one instant with what describes it: the chart's model and
     the outputs ``[q_encoder, u10_local, u9_local, u10_erls, u10_chord]`` (the layout of
-    :data:`OUTPUTS`)."""
+    :data:`OUTPUTS`). A named tuple: a closed loop takes one every plant period."""
 
     x: np.ndarray
     model: ErlsModel

@@ -295,6 +295,7 @@ class ControlLoop:
         sc = blocks.scenario
         self.u_prev = 0.0
         self.last_mpc = None
+        self.last_x_hat = None            # the observer's estimate of the last period (MPC)
         self._rows = [0, sc.measured_index]
         self._k = 0                       # the period, as the stamp of its measurement
         self.observer_step = ObserverStep(
@@ -314,6 +315,7 @@ class ControlLoop:
         step = self.controller_step
         if isinstance(step, MpcStep):
             est = self.observer_step.step(k, y[self._rows])
+            self.last_x_hat = est.x_hat
             cmd = step.answer(k, est.x_hat, q_ref, math.nan, k)
             self.last_mpc = cmd.mpc
             self.observer_step.note_command(k, cmd.tau_nm)
@@ -324,6 +326,14 @@ class ControlLoop:
             u = 0.0
         self.u_prev = u
         return u
+
+
+def _padded(values: list, n: int, width: int | None = None) -> np.ndarray:
+    """``values`` as an array of ``n`` rows (of ``width`` entries), zeros after its end."""
+    out = np.zeros(n if width is None else (n, width))
+    if values:
+        out[: len(values)] = values
+    return out
 
 
 def simulate(scenario: Scenario, recorder=None) -> SimResult:
@@ -341,43 +351,34 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
     kc = scenario.ticks_per_control
     K = (N + kc - 1) // kc
     q_ref = scenario.q_ref_rad
-    xs = np.full((N + 1, plant.nstates), np.nan)
-    outs = np.full((N + 1, 5), np.nan)        # PlantSnapshot.outputs of every sample
-    charts = [plant.chart]
-    taus = np.zeros(N + 1)
+    # The logs are lists of the values themselves (each step's state and outputs are new
+    # arrays, never changed afterwards), made arrays once at the end: cheaper per period than
+    # writing rows of preallocated arrays.
     snap = plant.snapshot()
-    xs[0], outs[0] = snap.x, snap.outputs
-    t_ctrl = np.zeros(K)
-    y_meas = np.zeros((K, 3))
-    cmds = np.zeros(K)
-    xh = np.zeros((K, blocks.observer.augmented.nstates)) if blocks.observer else None
-    its = np.zeros(K, dtype=int) if blocks.mpc else None
-    solve_t = np.zeros(K) if blocks.mpc else None
-    status = []
+    x_log, out_log, charts, tau_log = [snap.x], [snap.outputs], [snap.chart], []
+    t_ctrl, y_meas, cmds, xh, its, solve_t, status = [], [], [], [], [], [], []
     fault = None
     u = 0.0                 # the torque commanded to the plant this period
     u_next = 0.0            # with a command delay: the newest answer, applied from next period
     delayed = scenario.command_delay_steps == 1
     if recorder is not None:
         recorder.start(scenario, blocks)
-    n_done = N
     for i in range(N):
         if i % kc == 0:
-            k = i // kc
             y = plant.measure()
             answer = loop.command(y, q_ref)
             if delayed:
                 u, u_next = u_next, answer
             else:
                 u = answer
-            t_ctrl[k] = plant.t_s
-            y_meas[k] = y
-            cmds[k] = answer
+            t_ctrl.append(plant.t_s)
+            y_meas.append(y)
+            cmds.append(answer)
             if blocks.observer is not None:
-                xh[k] = blocks.observer.x_hat
+                xh.append(loop.last_x_hat)
                 res = loop.last_mpc
-                its[k] = res.iterations
-                solve_t[k] = res.solve_time_s
+                its.append(res.iterations)
+                solve_t.append(res.solve_time_s)
                 status.append(res.status)
             if recorder is not None:
                 recorder.control(plant.t_s, y, answer, blocks, loop.last_mpc)
@@ -386,15 +387,29 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
             plant.step(u, PLANT_DT_S)
         except PlantFault as exc:
             fault = str(exc)
-            n_done = i
             break
-        taus[i] = plant.last_tau_applied_nm
+        tau = plant.last_tau_applied_nm
+        tau_log.append(tau)
         snap = plant.snapshot()
-        xs[i + 1], outs[i + 1] = snap.x, snap.outputs
+        x_log.append(snap.x)
+        out_log.append(snap.outputs)
         charts.append(snap.chart)
         if recorder is not None:
-            recorder.plant(i * PLANT_DT_S, start, taus[i])
+            recorder.plant(i * PLANT_DT_S, start, tau)
+    n_done = len(tau_log)       # plant steps done (fewer than N after a fault)
+    xs = np.full((N + 1, plant.nstates), np.nan)
+    xs[: n_done + 1] = x_log
+    outs = np.full((N + 1, 5), np.nan)        # PlantSnapshot.outputs of every sample
+    outs[: n_done + 1] = out_log
+    taus = np.zeros(N + 1)
+    taus[:n_done] = tau_log
     taus[n_done] = taus[n_done - 1] if n_done > 0 else 0.0
+    t_ctrl, y_meas, cmds = _padded(t_ctrl, K), _padded(y_meas, K, 3), _padded(cmds, K)
+    if blocks.observer is not None:
+        xh = _padded(xh, K, blocks.observer.augmented.nstates)
+        its, solve_t = _padded(its, K).astype(int), _padded(solve_t, K)
+    else:
+        xh = its = solve_t = None
     t = np.arange(N + 1) * PLANT_DT_S
     q, u10, chord = outs[:, 0], outs[:, 3], outs[:, 4]
     result = SimResult(
