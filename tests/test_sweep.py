@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -125,6 +126,17 @@ def test_shipped_studies_load():
     ranges = {a.name: (min(a.values), max(a.values)) for a in rmap.axes}
     assert ranges == {"L1": (0.8, 1.2), "E": (0.7, 1.3), "m": (0.7, 1.3),
                       "torque_gain": (0.7, 1.3)}
+
+
+
+def test_the_timing_studies_of_the_docs_load():
+    # docs/performance.md's commands run these files
+    docs = Path(__file__).resolve().parents[1] / "docs" / "studies"
+    sizes = {p.stem: len(expand(load_study(p))) for p in sorted(docs.glob("*.yaml"))}
+    assert sizes == {"l1_e_400": 400, "s0_cpu": 8, "speedup_24": 24}
+    s0 = {p.scenario for p in expand(load_study(docs / "s0_cpu.yaml"))}
+    # the same closed loop eight times: only the seed differs, and S0 has no noise
+    assert len(s0) == 8 and {replace(sc, seed=0) for sc in s0} == {Scenario(duration_s=4.0)}
 
 
 # ------------------------------------------------------------------ keys and seeds
