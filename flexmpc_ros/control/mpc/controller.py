@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -67,7 +67,7 @@ class MpcResult:
     slack_u10_m: float
     safe_stop_required: bool
     #: what ``y_pred`` is computed from: ``(Yz, z_head, shape)``, ``y = Yz @ z_head``
-    _y_from: tuple | None = None
+    _y_from: tuple | None = field(default=None, repr=False, compare=False)
 
     @property
     def y_pred(self) -> np.ndarray:
