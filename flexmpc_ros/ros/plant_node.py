@@ -323,6 +323,13 @@ class PlantNode(FlexNode):
     def _refuse(self, reason: str) -> None:
         self.counts[reason] += 1
 
+    def _limited(self, tau: float) -> float:
+        """An accepted command within the torque limit (a clamp is counted)."""
+        if abs(tau) > self.tau_max:
+            self.n_clamped += 1
+            return math.copysign(self.tau_max, tau)
+        return tau
+
     def _on_command(self, data: bytes) -> None:
         self.n_received += 1
         recv_ns = wall_ns()
@@ -349,7 +356,7 @@ class PlantNode(FlexNode):
             # command tick 0 applies; once the run has started it comes too late
             self.n_prerun_answers += 1
             if self.prerun and stamp > self.cmd_stamp_ns:
-                self.u = math.copysign(min(abs(tau), self.tau_max), tau)
+                self.u = self._limited(tau)
                 self.cmd_stamp_ns = stamp
                 self._prerun_caught_up = self._prerun_caught_up or stamp == self.last_meas_stamp
             return None
@@ -364,9 +371,7 @@ class PlantNode(FlexNode):
                 return self._refuse("stale")
         elif stamp != self.waiting_stamp:  # lockstep: only the instant waited for moves it
             return self._refuse("stale")
-        if abs(tau) > self.tau_max:
-            tau = math.copysign(self.tau_max, tau)
-            self.n_clamped += 1
+        tau = self._limited(tau)
         if self.realtime:
             self.n_accepted += 1
             self.cmd_latency_s = (recv_ns - stamp) * 1e-9

@@ -328,9 +328,9 @@ class ControlLoop:
         return u
 
 
-def _padded(values: list, n: int, width: int | None = None) -> np.ndarray:
-    """``values`` as an array of ``n`` rows (of ``width`` entries), zeros after its end."""
-    out = np.zeros(n if width is None else (n, width))
+def _padded(values: list, n: int, width: int | None = None, fill: float = 0.0) -> np.ndarray:
+    """``values`` as an array of ``n`` rows (of ``width`` entries), ``fill`` after its end."""
+    out = np.full(n if width is None else (n, width), fill)
     if values:
         out[: len(values)] = values
     return out
@@ -397,12 +397,9 @@ def simulate(scenario: Scenario, recorder=None) -> SimResult:
         if recorder is not None:
             recorder.plant(i * PLANT_DT_S, start, tau)
     n_done = len(tau_log)       # plant steps done (fewer than N after a fault)
-    xs = np.full((N + 1, plant.nstates), np.nan)
-    xs[: n_done + 1] = x_log
-    outs = np.full((N + 1, 5), np.nan)        # PlantSnapshot.outputs of every sample
-    outs[: n_done + 1] = out_log
-    taus = np.zeros(N + 1)
-    taus[:n_done] = tau_log
+    xs = _padded(x_log, N + 1, plant.nstates, np.nan)
+    outs = _padded(out_log, N + 1, 5, np.nan)     # PlantSnapshot.outputs of every sample
+    taus = _padded(tau_log, N + 1)
     taus[n_done] = taus[n_done - 1] if n_done > 0 else 0.0
     t_ctrl, y_meas, cmds = _padded(t_ctrl, K), _padded(y_meas, K, 3), _padded(cmds, K)
     if blocks.observer is not None:
