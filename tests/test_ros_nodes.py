@@ -382,6 +382,7 @@ def test_realtime_plant_holds_its_run_until_the_loop_keeps_up(ctx):
         node._on_command(CMD.encode(meas[1].stamp_ns, None, None, [9.0]))    # clamped to 5
         node._on_tick()                                  # still behind: one more measurement
         assert node.prerun and len(meas) == 4 and not states and node.u == 5.0
+        assert node.n_clamped == 1                       # the clamp is counted
         assert node._status()[1] == "waiting for the answer to the newest measurement"
         node._on_command(CMD.encode(meas[3].stamp_ns, None, None, [-2.0]))   # caught up
         node._on_command(CMD.encode(meas[2].stamp_ns, None, None, [3.0]))    # older: no
