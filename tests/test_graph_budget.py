@@ -38,3 +38,15 @@ def test_busy_load_starts_and_stops_its_processes():
     with graphbench.busy_load(2) as procs:
         assert all(p.poll() is None for p in procs)
     assert all(p.poll() is not None for p in procs)
+
+
+def test_the_ratios_floor_is_the_mean_of_the_floors_on_both_sides_of_the_graph():
+    before = {"rtt_median_us": 200.0, "rtt_p99_us": 300.0, "n": 5000,
+              "cpu_cores": {"ping": 0.2, "pong": 0.1}, "reliability": "best_effort", "depth": 10}
+    after = dict(before, rtt_median_us=260.0, rtt_p99_us=340.0, n=4990,
+                 cpu_cores={"ping": 0.24, "pong": 0.12})
+    f = graphbench.bracketing_floor(before, after)
+    assert f["rtt_median_us"] == pytest.approx(230.0)
+    assert f["rtt_p99_us"] == pytest.approx(320.0)
+    assert f["cpu_cores"] == pytest.approx({"ping": 0.22, "pong": 0.11})
+    assert f["n"] == 9990 and f["before"] is before and f["after"] is after

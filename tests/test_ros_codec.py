@@ -1,6 +1,7 @@
 """The fast JointState CDR codec of the nodes against rclpy and mcap_ros2 (no processes)."""
 from __future__ import annotations
 
+import math
 import struct
 
 import numpy as np
@@ -144,3 +145,54 @@ def test_split_stamp():
     assert split_stamp(-1) == (-1, 999_999_999)
     with pytest.raises(ValueError, match="int32"):
         split_stamp(2**31 * 1_000_000_000)
+
+
+@pytest.mark.parametrize("names", NAME_SETS[:-1])
+@pytest.mark.parametrize("sizes", [(1, 0, 1), (0, 0, 1), (1, 1, 1), (1, 0, 0), (0, 0, 0)])
+def test_fixed_layout_packs_the_codecs_bytes_and_reads_them_back(names, sizes):
+    c = JointStateCodec(names)
+    n = len(names)
+    sizes = tuple(k * n for k in sizes)
+    f = c.fixed(sizes)
+    arrays = [a if k else None for a, k in zip(_rng_arrays(n, 4), sizes, strict=True)]
+    values = [v for a in arrays if a is not None for v in a.tolist()]
+    stamp = 1_234_567_890_123
+    data = f.pack(stamp, *values)
+    assert data == c.encode(stamp, *arrays)
+    assert len(data) == f.size
+    assert f.unpack(data) == (stamp, *values)
+    m = deserialize_message(data, JointState)
+    assert tuple(m.name) == tuple(names)
+    np.testing.assert_array_equal(np.asarray(m.position), arrays[0] if sizes[0] else [])
+
+
+def test_fixed_layout_refuses_what_is_not_its_layout():
+    c = JointStateCodec(topics.MEASUREMENT_NAMES)
+    f = c.fixed((3, 0, 3))
+    good = f.pack(5, 1.0, 2.0, 3.0, 0.5, 0.0, 0.0)
+    assert f.unpack(good) == (5, 1.0, 2.0, 3.0, 0.5, 0.0, 0.0)
+    other_names = JointStateCodec(("crank", "follower_midspan", "follower_midspan_chorD"))
+    assert f.unpack(other_names.encode(5, [1.0, 2.0, 3.0], None, [0.5, 0.0, 0.0])) is None
+    assert f.unpack(c.encode(5, [1.0, 2.0, 3.0])) is None              # no effort
+    assert f.unpack(c.encode(5, [1.0, 2.0, 3.0], [0.0] * 3, [0.5, 0.0, 0.0])) is None
+    assert f.unpack(good[:-8]) is None and f.unpack(good + b"\x00" * 8) is None
+    assert f.unpack(b"\x01\x00" + good[2:]) is None                    # big endian
+    lying = bytearray(good)
+    lying[88:92] = struct.pack("<I", 2)                                # position count 2
+    assert f.unpack(bytes(lying)) is None
+    with pytest.raises(CdrError):
+        c.decode(bytes(lying)[:40])
+    assert math.isnan(f.unpack(f.pack(5, math.nan, 2.0, 3.0, 0.5, 0.0, 0.0))[1])
+
+
+def test_fixed_layout_checks_its_arguments():
+    c = JointStateCodec(topics.COMMAND_NAMES)
+    with pytest.raises(ValueError, match="sizes"):
+        c.fixed((0, 0, 2))
+    with pytest.raises(ValueError, match="sizes"):
+        c.fixed((1, 1))
+    f = c.fixed((0, 0, 1))
+    with pytest.raises(ValueError, match="1 values expected, got 2"):
+        f.pack(0, 1.0, 2.0)
+    with pytest.raises(ValueError, match="int32"):
+        f.pack(2**31 * 10**9, 1.0)

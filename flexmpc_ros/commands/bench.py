@@ -259,9 +259,10 @@ def _emit(args, out: dict, t_start: float) -> int:
     g = out.get("graph")
     if g:
         fl = g["floor"]
-        print(f"floor (bare relay, best-effort readers): round trip median "
-              f"{fl['rtt_median_us']:.0f} us, p99 {fl['rtt_p99_us']:.0f} us; CPU per 1 ms period: "
-              + ", ".join(f"{k} {v:.3f} ms" for k, v in fl["cpu_cores"].items()))
+        print(f"floor (bare relay, best-effort readers, before / after the graph): round trip "
+              f"median {fl['before']['rtt_median_us']:.0f} / {fl['after']['rtt_median_us']:.0f} "
+              f"us (mean {fl['rtt_median_us']:.0f}), p99 {fl['rtt_p99_us']:.0f} us; CPU per 1 ms "
+              "period: " + ", ".join(f"{k} {v:.3f} ms" for k, v in fl["cpu_cores"].items()))
         print("graph CPU per 1 ms period: "
               + ", ".join(f"{k} {v:.3f} ms" for k, v in g["cpu_cores"].items())
               + f"; total {g['graph_cpu_cores']:.3f} ms")

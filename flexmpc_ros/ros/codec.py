@@ -188,6 +188,83 @@ class JointStateCodec:
             return _decode_arrays(data, end, stamp, self.names)
         return decode_joint_state(data)
 
+    def fixed(self, sizes: tuple[int, int, int]) -> FixedJointState:
+        """The layout of this codec's messages whose position, velocity and effort hold
+        ``sizes`` entries (each 0 or one per name), packed and parsed without numpy."""
+        return FixedJointState(self, sizes)
+
+
+class FixedJointState:
+    """One JointState layout: fixed names and a fixed number of entries in each array.
+
+    The small messages of the 1 kHz control path (measurement, torque command) always have the
+    same layout, so one precompiled :class:`struct.Struct` writes or reads a whole message:
+    the constant runs (encapsulation, names, lengths and padding) as byte fields, the stamp
+    and the values as numbers. That takes about a fifth of :meth:`JointStateCodec.encode` /
+    ``decode``'s time, which build and return numpy arrays; the bytes are the same.
+
+    Parameters
+    ----------
+    codec : JointStateCodec
+    sizes : (int, int, int)
+        Entries of position, velocity and effort: 0 or ``codec.n`` each.
+    """
+
+    def __init__(self, codec: JointStateCodec, sizes: tuple[int, int, int]):
+        sizes = tuple(int(k) for k in sizes)
+        if len(sizes) != 3 or any(k not in (0, codec.n) for k in sizes):
+            raise ValueError(f"sizes must be three of 0 or {codec.n}, got {sizes!r}")
+        self.names = codec.names
+        self.sizes = sizes
+        self.n_values = sum(sizes)
+        runs = codec._layout(tuple(k > 0 for k in sizes))
+        fmt = ["<", f"{len(runs[0])}s", "iI", f"{len(runs[1])}s"]
+        for run in runs[2:]:
+            fmt += [f"{codec.n}d", f"{len(run)}s"]
+        self._struct = struct.Struct("".join(fmt))
+        self.size = self._struct.size
+        self._runs = runs
+        # the unpacked fields: run, sec, nanosec, run, then per non-empty array its values and
+        # the run after them
+        n, m = codec.n, len(runs) - 2
+        self._run_fields = (0, 3) + tuple(4 + i * (n + 1) + n for i in range(m))
+        self._value_fields = tuple(4 + i * (n + 1) + j for i in range(m) for j in range(n))
+
+    def pack(self, stamp_ns: int, *values: float) -> bytes:
+        """The message stamped ``stamp_ns`` holding ``values`` (position's, then velocity's,
+        then effort's entries, :attr:`n_values` floats).
+
+        Raises
+        ------
+        ValueError
+            Wrong number of values, or a stamp outside ``builtin_interfaces/Time``.
+        """
+        if len(values) != self.n_values:
+            raise ValueError(f"{self.names}: {self.n_values} values expected, got {len(values)}")
+        sec, nanosec = split_stamp(stamp_ns)
+        runs = self._runs
+        if len(runs) == 2:
+            return self._struct.pack(runs[0], sec, nanosec, runs[1])
+        args = [runs[0], sec, nanosec, runs[1]]
+        n = len(self.names)
+        for i, run in enumerate(runs[2:]):
+            args += values[i * n:(i + 1) * n]
+            args.append(run)
+        return self._struct.pack(*args)
+
+    def unpack(self, data: bytes) -> tuple | None:
+        """``(stamp_ns, v_0, ..., v_{n_values-1})`` of a message of exactly this layout; None
+        for any other bytes (other names, sizes or encapsulation; :meth:`JointStateCodec.decode`
+        parses those or says what is wrong)."""
+        if len(data) != self.size:
+            return None
+        fields = self._struct.unpack(data)
+        runs = self._runs
+        for j, run in zip(self._run_fields, runs, strict=True):
+            if fields[j] != run:
+                return None
+        return (fields[1] * NS_PER_S + fields[2], *[fields[j] for j in self._value_fields])
+
 
 class DecodedJointState:
     """A parsed JointState: ``stamp_ns``, ``names`` (tuple), ``position``, ``velocity``,

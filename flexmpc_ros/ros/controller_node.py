@@ -95,7 +95,7 @@ class ControllerBase(FlexNode):
         """Publisher, reference and input; ``local_input``: the input is handed over
         in-process (no subscription); ``command_sink(stamp, tau)`` gets every command right
         after it is published."""
-        self.cmd_codec = JointStateCodec(topics.COMMAND_NAMES)
+        self.cmd_layout = JointStateCodec(topics.COMMAND_NAMES).fixed((0, 0, 1))
         qo = QOS_OVERRIDES()
         self.pub_cmd = self.create_publisher(
             JointState, topics.node_topic(topics.TORQUE_COMMAND),
@@ -168,8 +168,7 @@ class ControllerBase(FlexNode):
     def _send(self, command) -> None:
         """Publish ``command`` (:class:`~flexmpc_ros.sim.loop.Command`), then hand it to the
         composed observer."""
-        self.pub_cmd.publish(self.cmd_codec.encode(command.stamp_ns, None, None,
-                                                   [command.tau_nm]))
+        self.pub_cmd.publish(self.cmd_layout.pack(command.stamp_ns, command.tau_nm))
         if self._command_sink is not None:
             self._command_sink(command.stamp_ns, command.tau_nm)
         self.n_cmd += 1

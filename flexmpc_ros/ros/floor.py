@@ -2,8 +2,14 @@
 
 What one 1 kHz hop costs on this machine with nothing of ours in it, measured the way the
 graph runs: the same executor (``EventsExecutor``, via :func:`~flexmpc_ros.ros.node.run_node`),
-pre-serialized JointState bytes of the measurement's size, the QoS of the measurement topic,
-the launcher's environment (leased domain, localhost discovery, the Fast DDS profile).
+pre-serialized JointState bytes of the measurement's layout (packed as the plant packs
+them), the QoS of the measurement topic,
+the launcher's environment (leased domain, localhost discovery, the Fast DDS profile) and
+its realtime scheduling: ``ping`` stands in for the plant and ``pong`` for the composed
+observer and controller, each with that process's SCHED_FIFO priority (where permitted) and
+CPU. Without the same scheduling the relay's round trip depends on where the kernel puts the
+two processes (on this 2-core host 145 to 240 us from one run to the next) more than on the
+middleware.
 
 * ``ping``: a 1 kHz steady timer publishes a message stamped with the wall clock on
   ``floor/ping`` and takes the answers on ``floor/pong``; the round trip of each answer is
@@ -17,18 +23,22 @@ figures beside these, measured in the same run.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
+from types import SimpleNamespace
 
 import numpy as np
 
+from ..recording import topics
 from .codec import JointStateCodec
 
 PING, PONG = "floor/ping", "floor/pong"
-_NAMES = ("crank", "follower_midspan")
+_NAMES = topics.MEASUREMENT_NAMES
 
 
-def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth: int):
+def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth: int,
+          rt_priority: int, pin: bool):
     from rclpy.clock import Clock, ClockType
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
@@ -45,6 +55,7 @@ def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth
         def __init__(self):
             super().__init__("floor_ping")
             self.codec = JointStateCodec(_NAMES)
+            self.layout = self.codec.fixed((len(_NAMES), 0, len(_NAMES)))  # as the plant's
             self.pub = self.create_publisher(JointState, PING, pub_profile)
             self.sub = self.create_subscription(JointState, PONG, self._on_pong, profile,
                                                 raw=True)
@@ -59,8 +70,7 @@ def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth
                 self.finished = True
                 return
             if self.sub.get_publisher_count() > 0:
-                self.pub.publish(self.codec.encode(wall_ns(), position=(0.1, 1e-4),
-                                                   effort=(0.0, 0.0)))
+                self.pub.publish(self.layout.pack(wall_ns(), 0.1, 1e-4, 0.0, 0.0, 0.0, 0.0))
 
         def _on_pong(self, data: bytes):
             now = wall_ns()
@@ -81,25 +91,44 @@ def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth
             self.sub = self.create_subscription(JointState, PING, self.pub.publish, profile,
                                                 raw=True)
 
-    return Ping() if role == "ping" else Pong()
+    node = Ping() if role == "ping" else Pong()
+    _schedule_like_the_graph(role, rt_priority, pin)
+    return node
+
+
+def _schedule_like_the_graph(role: str, rt_priority: int, pin: bool) -> None:
+    """Every thread of this process (those started later inherit it) as the launcher sets the
+    process ``role`` stands in for: SCHED_FIFO at its priority, bound to its CPU."""
+    from .launch.processes import Processes, cpu_plan, pin_cpus, set_realtime_priority
+    from .launch.topology import COMPOSED
+
+    name = "plant" if role == "ping" else COMPOSED
+    me = Processes({name: SimpleNamespace(pid=os.getpid())})
+    if rt_priority:
+        set_realtime_priority(me, rt_priority)
+    if pin:
+        pin_cpus(me, cpu_plan(("plant", COMPOSED), os.sched_getaffinity(0)))
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m flexmpc_ros.ros.floor ROLE DURATION_S WARMUP_S RELIABILITY DEPTH``."""
+    """``python -m flexmpc_ros.ros.floor ROLE DURATION_S WARMUP_S RELIABILITY DEPTH
+    RT_PRIORITY PIN``."""
     from .node import run_node
 
     argv = sys.argv[1:] if argv is None else argv
-    role, duration_s, warmup_s, reliability, depth = argv[:5]
+    role, duration_s, warmup_s, reliability, depth, rt_priority, pin = argv[:7]
     return run_node(lambda: _node(role, float(duration_s), float(warmup_s), reliability,
-                                  int(depth)), args=["floor"])
+                                  int(depth), int(rt_priority), pin == "1"), args=["floor"])
 
 
 def measure_floor(duration_s: float = 5.0, *, reliability: str = "reliable", depth: int = 10,
-                  warmup_s: float = 1.0, python: str = sys.executable) -> dict:
+                  warmup_s: float = 1.0, rt_priority: int = 20, pin: bool = True,
+                  python: str = sys.executable) -> dict:
     """Run the relay for ``duration_s`` (after ``warmup_s``); CPU per process and round trip.
 
     The writers are reliable, as the graph's; ``reliability`` is the readers' (best effort:
-    the realtime control path's readers).
+    the realtime control path's readers). ``rt_priority`` and ``pin`` as ``flexmpc run``'s
+    (``--rt-priority``, ``--no-pin``): the scheduling of the graph it is compared with.
 
     Returns ``{"cpu_cores": {"ping": .., "pong": ..}, "rtt_median_us", "rtt_p99_us", "n",
     "reliability", "depth"}``.
@@ -111,7 +140,8 @@ def measure_floor(duration_s: float = 5.0, *, reliability: str = "reliable", dep
 
     with lease_domain() as lease:
         env = child_env(lease.domain_id)
-        args = [str(duration_s), str(warmup_s), reliability, str(depth)]
+        args = [str(duration_s), str(warmup_s), reliability, str(depth), str(int(rt_priority or 0)),
+                "1" if pin else "0"]
         pong = subprocess.Popen([python, "-m", __name__, "pong", *args], env=env,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 stdin=subprocess.DEVNULL)

@@ -7,7 +7,14 @@
 2. the realtime MPC graph (:func:`flexmpc_ros.ros.launch.run_graph`) for ``duration_s``,
    optionally with ``load`` busy processes at normal priority beside it (one per core: what a
    robot computer running other work looks like);
-3. a short lockstep MPC run, for its plant steps per wall second.
+3. the floor again;
+4. a short lockstep MPC run, for its plant steps per wall second.
+
+The floor is measured on both sides of the graph because this shared host changes speed
+over tens of seconds: one floor's median round trip differs from the next by up to a third,
+so a ratio to a floor taken only before the graph says as much about the host's phase as
+about the graph. The ratio's reference is the mean of the two medians. Both floors run
+without the ``load`` (the graph's processes have SCHED_FIFO priority, the relay's do not).
 
 and reports per process the CPU per 1 ms period (cores x 1 ms), the per-node step times the
 nodes report on ``/diagnostics`` (observer update, MPC step, QP solve), the deadline figures
@@ -71,6 +78,21 @@ def _node_step_times(run) -> dict:
     return out
 
 
+def bracketing_floor(before: dict, after: dict) -> dict:
+    """The floor measured before and after the graph, as one: the mean of the two runs'
+    round-trip medians, p99s and CPU per process; the two runs under ``before`` and
+    ``after``."""
+    keys = ("rtt_median_us", "rtt_p99_us")
+    out = {k: 0.5 * (before[k] + after[k]) for k in keys}
+    out["cpu_cores"] = {k: 0.5 * (before["cpu_cores"][k] + after["cpu_cores"][k])
+                        for k in before["cpu_cores"]}
+    out["n"] = before["n"] + after["n"]
+    for k in ("reliability", "depth"):
+        out[k] = before[k]
+    out["before"], out["after"] = before, after
+    return out
+
+
 def graph_budget(duration_s: float = 10.0, load: int = 0, floor_s: float = 5.0,
                  rt_priority: int = 20, layout: str = "composed", log=print) -> dict:
     from ..analysis.runs import run_metrics
@@ -80,16 +102,18 @@ def graph_budget(duration_s: float = 10.0, load: int = 0, floor_s: float = 5.0,
     from .launch import run_graph
 
     out: dict = {"load_processes": load, "layout": layout, "rt_priority": rt_priority}
-    log(f"middleware floor: two-process relay at 1 kHz for {floor_s:g} s ...")
-    floor = measure_floor(floor_s, reliability="best_effort")
-    out["floor"] = floor
     with tempfile.TemporaryDirectory(prefix="flexmpc_bench_") as tmp:
         bag = Path(tmp) / "graph.mcap"
+        log(f"middleware floor: two-process relay at 1 kHz for {floor_s:g} s ...")
+        before = measure_floor(floor_s, reliability="best_effort", rt_priority=rt_priority)
         log(f"realtime MPC graph for {duration_s:g} s"
             + (f" beside {load} busy processes" if load else "") + " ...")
         with busy_load(load) if load else contextlib.nullcontext():
             res = run_graph(Scenario(controller="mpc", duration_s=duration_s), mode="realtime",
                             bag=bag, rt_priority=rt_priority, layout=layout)
+        log(f"middleware floor again for {floor_s:g} s ...")
+        after = measure_floor(floor_s, reliability="best_effort", rt_priority=rt_priority)
+        out["floor"] = floor = bracketing_floor(before, after)
         run = read_run(str(bag))
         m = run_metrics(run)
         log("lockstep MPC graph for 2 s ...")

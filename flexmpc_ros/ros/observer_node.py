@@ -121,6 +121,9 @@ class ObserverNode(FlexNode):
         self.est_layout = content.StateEstimateLayout(self.nominal, self.observer)
         self.est_names = self.est_layout.names
         self.meas_codec = JointStateCodec(topics.MEASUREMENT_NAMES)
+        n_meas = len(topics.MEASUREMENT_NAMES)
+        self.meas_layout = self.meas_codec.fixed((n_meas, 0, n_meas))
+        self._u_field = 1 + scenario.measured_index     # of the vibration output used
         self.cmd_codec = JointStateCodec(topics.COMMAND_NAMES)
         self.est_codec = JointStateCodec(self.est_names)
 
@@ -193,23 +196,36 @@ class ObserverNode(FlexNode):
             self.n_bad_commands += 1
 
     def _on_measurement(self, data: bytes) -> None:
+        v = self.meas_layout.unpack(data)     # the plant's layout, parsed without numpy
+        if v is None:
+            parsed = self._parse_measurement(data)
+            if parsed is None:
+                return
+            stamp, y, tau = parsed
+        else:
+            stamp, y, tau = v[0], np.array((v[1], v[self._u_field])), v[4]
+        self.last_rx = time.monotonic()
+        self._t_step = time.perf_counter()
+        self.observer_step.measurement(stamp, y, tau, self._now_ns())
+        if self.realtime:       # the period's work is done (composed: the command too)
+            publish_due()
+
+    def _parse_measurement(self, data: bytes):
+        """``(stamp_ns, y, tau_plant_nm)`` of a measurement in any other layout; None (and
+        counted) if it is not one: not decodable, other names, or not a position per name."""
         try:
             m = self.meas_codec.decode(data)
         except CdrError:
             self.n_refused += 1
-            return  # no stamp to answer with
+            return None  # no stamp to answer with
         if (m.names != topics.MEASUREMENT_NAMES
                 or m.position.shape[0] != len(topics.MEASUREMENT_NAMES)):
             self.n_refused += 1
-            return
-        self.last_rx = time.monotonic()
+            return None
         y = np.array(m.position[self._rows], dtype=float)    # [q, the vibration output used]
         tau = (float(m.effort[0]) if m.effort.shape[0] == len(topics.MEASUREMENT_NAMES)
                else math.nan)
-        self._t_step = time.perf_counter()
-        self.observer_step.measurement(m.stamp_ns, y, tau, self._now_ns())
-        if self.realtime:       # the period's work is done (composed: the command too)
-            publish_due()
+        return m.stamp_ns, y, tau
 
     def _on_timer(self) -> None:
         upd = self.node_params.take_update()

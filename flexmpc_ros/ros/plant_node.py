@@ -189,10 +189,12 @@ class PlantNode(FlexNode):
         self.kc = self.scenario.ticks_per_control
         self.tau_max = float(self.scenario.tau_max_nm)
 
-        self.meas_codec = JointStateCodec(topics.MEASUREMENT_NAMES)
+        n_meas = len(topics.MEASUREMENT_NAMES)
+        self.meas_layout = JointStateCodec(topics.MEASUREMENT_NAMES).fixed((n_meas, 0, n_meas))
         self.state_layout = content.PlantStateLayout(self.model)
         self.state_codec = JointStateCodec(self.state_layout.names)
         self.cmd_codec = JointStateCodec(topics.COMMAND_NAMES)
+        self.cmd_layout = self.cmd_codec.fixed((0, 0, 1))
         qo = QOS_OVERRIDES()
         md = cfg.mode
         self.pub_meas = self.create_publisher(
@@ -333,18 +335,20 @@ class PlantNode(FlexNode):
     def _on_command(self, data: bytes) -> None:
         self.n_received += 1
         recv_ns = wall_ns()
-        try:
-            m = self.cmd_codec.decode(data)
-        except (CdrError, IndexError):
-            return self._refuse("malformed")
-        if m.names != topics.COMMAND_NAMES:
-            return self._refuse("wrong_name")
-        if m.effort.shape[0] != 1:
-            return self._refuse("wrong_size")
-        tau = float(m.effort[0])
+        v = self.cmd_layout.unpack(data)      # the controllers' layout, parsed without numpy
+        if v is None:
+            try:
+                m = self.cmd_codec.decode(data)
+            except (CdrError, IndexError):
+                return self._refuse("malformed")
+            if m.names != topics.COMMAND_NAMES:
+                return self._refuse("wrong_name")
+            if m.effort.shape[0] != 1:
+                return self._refuse("wrong_size")
+            v = (m.stamp_ns, float(m.effort[0]))
+        stamp, tau = v
         if not math.isfinite(tau):
             return self._refuse("non_finite")
-        stamp = m.stamp_ns
         if self.last_meas_stamp is None or stamp > self.last_meas_stamp:
             return self._refuse("future")
         tick = self.stamp_tick.get(stamp)
@@ -394,7 +398,10 @@ class PlantNode(FlexNode):
         return None
 
     # ------------------------------------------------------------------ publishing
-    def _publish_measurement(self, stamp_ns: int, tick: int) -> None:
+    def _publish_measurement(self, stamp_ns: int | None, tick: int) -> int:
+        """Publish the sensors' reading of tick ``tick`` stamped ``stamp_ns`` (None: the wall
+        clock once the reading is taken, as the floor's ping stamps its message just before
+        packing it); returns the stamp."""
         y = self.plant.measure()
         fault = self.cfg.sensor_fault
         if fault != "none":
@@ -405,12 +412,16 @@ class PlantNode(FlexNode):
                 y[1:] = math.nan
         # effort: the torque in force at the crank now (the held command or the watchdog's),
         # none at the follower; the controller's move limit acts on it (controller_node)
-        self.pub_meas.publish(self.meas_codec.encode(stamp_ns, y, None, (self.u, 0.0, 0.0)))
+        values = (*y.tolist(), self.u, 0.0, 0.0)
+        if stamp_ns is None:
+            stamp_ns = wall_ns()
+        self.pub_meas.publish(self.meas_layout.pack(stamp_ns, *values))
         self.stamp_tick[stamp_ns] = tick
         if len(self.stamp_tick) > 4096:
             self.stamp_tick.popitem(last=False)
         self.last_meas_stamp = stamp_ns
         self.last_meas_tick = tick
+        return stamp_ns
 
     def _publish_clock(self, stamp_ns: int) -> None:
         sec, nsec = split_stamp(stamp_ns)
@@ -506,7 +517,7 @@ class PlantNode(FlexNode):
                 self.t_start_wall = time.perf_counter()
                 return True
             # mapped to tick -kc: its answer is in force at tick 0 with the age of one period
-            self._publish_measurement(wall_ns(), -self.kc)
+            self._publish_measurement(None, -self.kc)
         self.n_prerun_periods += 1
         return False
 
@@ -520,7 +531,6 @@ class PlantNode(FlexNode):
         if self.prev_tick_wall is not None and now - self.prev_tick_wall > 1.5 * self.dt_s:
             self.n_overruns += 1
         self.prev_tick_wall = now
-        stamp = wall_ns()
         i = self.i
         if i % self.kc == 0 and self._next_cmd is not None:
             # a command takes effect at a control instant, one control period after the
@@ -548,7 +558,9 @@ class PlantNode(FlexNode):
         if i % self.kc == 0:
             if i > 0 and not (age <= self.kc * self.dt_s + 1e-12):
                 self.n_not_on_time += 1
-            self._publish_measurement(stamp, i)
+            stamp = self._publish_measurement(None, i)    # the tick's stamp
+        else:
+            stamp = wall_ns()
         out = self._step()
         if out is None:
             self._finish()

@@ -309,9 +309,9 @@ class KillAndRestart(ProcessFault):
         if watcher.wait_status(name, t_restart, injector.ready_timeout_s):
             ev.t_ready_ns = time.time_ns()
             if injector.restart_rt and injector.rt_priority:
-                from ..launch.processes import set_realtime_priority
+                from ..launch.processes import Processes, set_realtime_priority
 
-                set_realtime_priority(_One(name, new), int(injector.rt_priority))
+                set_realtime_priority(Processes({name: new}), int(injector.rt_priority))
         else:
             ev.error = (f"the restarted {name} did not report within "
                         f"{injector.ready_timeout_s:g} s")
@@ -352,14 +352,6 @@ class KillPlant(ProcessFault):
         with watcher.lock:
             ev.statuses = {n: st for _t, n, st in watcher.log}
         return ev
-
-
-class _One:
-    """One process as the ``procs`` argument of
-    :func:`~flexmpc_ros.ros.launch.processes.set_realtime_priority`."""
-
-    def __init__(self, name, proc):
-        self.procs = {name: proc}
 
 
 #: Every fault case, in the order ``flexmpc run --help`` lists them.

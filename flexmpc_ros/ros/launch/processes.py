@@ -114,6 +114,15 @@ class ProcessSet:
         self.stop(list(self.procs), grace_s)
 
 
+class Processes:
+    """Processes by name outside a :class:`ProcessSet` (a restarted node, the floor's relay),
+    as the ``procs`` argument of :func:`set_realtime_priority` and :func:`pin_cpus`; each value
+    has a ``pid``."""
+
+    def __init__(self, procs: Mapping[str, Any]):
+        self.procs = dict(procs)
+
+
 #: SCHED_FIFO priority offsets above ``rt_priority`` per node (the control path first).
 RT_OFFSETS = {"plant": 2, "controller": 1, "observer": 1, COMPOSED: 1, "pid": 1, "recorder": 0}
 
