@@ -132,6 +132,7 @@
     mpc.adaptive_rho_interval: 50
     mpc.polish: false
     mpc.warm_start: true
+    mpc.unconstrained_first: true
     mpc.qp_variables: "levels"
     mpc.terminal_cost: "lqr_moves"
     mpc.terminal_scale: 1.0

@@ -13,6 +13,7 @@ import pytest
 import scipy.linalg
 
 from flexmpc_ros.control.mpc import (
+    CLOSED_FORM_STATUS,
     MpcConfig,
     MpcController,
     MpcResult,
@@ -198,13 +199,18 @@ def _random_unconstrained_steps(ctrl, seed: int, n: int):
         x = rng.normal(size=4) * np.array([0.1, 1.0, 1e-4, 1e-2])
         tau_prev, r = rng.normal(), rng.normal() * 0.3
         res = ctrl.step(x, r, u_prev_nm=tau_prev)
-        assert res.status == "solved" and not res.fallback
+        # no constraint can be active: the step's own closed form, or OSQP when it is off
+        want = CLOSED_FORM_STATUS if ctrl.config.unconstrained_first else "solved"
+        assert res.status == want and not res.fallback
+        assert (res.iterations == 0) == ctrl.config.unconstrained_first
         yield x, tau_prev, r, res
 
 
-def test_unconstrained_step_equals_closed_form_gain():
+@pytest.mark.parametrize("unconstrained_first", [True, False])
+def test_unconstrained_step_equals_closed_form_gain(unconstrained_first):
     sys = toy_system()
-    cfg = tight(tau_max_nm=1e6, dtau_max_nm=1e6, w_tau=1e-3, terminal_cost="none")
+    cfg = tight(tau_max_nm=1e6, dtau_max_nm=1e6, w_tau=1e-3, terminal_cost="none",
+                unconstrained_first=unconstrained_first)
     K = _closed_form_gain(sys, cfg)  # without terminal cost (with: see the terminal section)
     ctrl = MpcController(sys, cfg)
     for x, tau_prev, r, res in _random_unconstrained_steps(ctrl, seed=1, n=5):
@@ -621,12 +627,15 @@ def replace_cfg(cfg, **kw):
     return replace(cfg, **kw)
 
 
+@pytest.mark.parametrize("unconstrained_first", [True, False])
 @pytest.mark.parametrize("form, delay", [("lqr", 0), ("lqr_moves", 0), ("lqr_moves", 1)])
-def test_unconstrained_step_with_terminal_cost_equals_closed_form(form, delay):
+def test_unconstrained_step_with_terminal_cost_equals_closed_form(form, delay,
+                                                                   unconstrained_first):
     # the general case: hc < hp, so the held torque and the horizon's end enter the maps
     sys = toy_system()
     cfg = tight(tau_max_nm=1e6, dtau_max_nm=1e6, w_tau=1e-3, w_u10=3e3, w_dtau=1e-2,
-                terminal_cost=form, terminal_r=2.0, terminal_scale=0.7, delay_steps=delay)
+                terminal_cost=form, terminal_r=2.0, terminal_scale=0.7, delay_steps=delay,
+                unconstrained_first=unconstrained_first)
     ctrl = MpcController(sys, cfg)
     _, _, _, xi_ref = tail_model(sys, form, cfg.w_q, cfg.w_u10)
     first_move = _closed_form_with_terminal(sys, cfg, ctrl.terminal_weight, xi_ref)
@@ -856,3 +865,63 @@ def test_refused_bounds_are_reported_by_the_per_step_update():
     q = np.zeros(solver.nv)
     assert solver.update_vectors(q, l, u) == 0
     assert solver.update_vectors(q, u, l) != 0
+
+
+# ---------------------------------------------------------------- the closed form
+
+
+def test_closed_form_steps_and_osqp_steps_follow_the_same_trajectory():
+    # a step of 0.5 rad with |tau| <= 0.3 and |dtau| <= 0.05: the limits are active for most
+    # of a second, then the loop settles with none active; both controllers solve the same QPs
+    sys = toy_system()
+    cfg = tight(tau_max_nm=0.3, dtau_max_nm=0.05)
+    a = MpcController(sys, cfg)
+    b = MpcController(sys, replace(cfg, unconstrained_first=False))
+    xa, ta, ra = closed_loop(a, sys, 0.5, 1500)
+    xb, tb, rb = closed_loop(b, sys, 0.5, 1500)
+    assert abs(xa[-1, 0] - 0.5) < 1e-3
+    np.testing.assert_allclose(ta, tb, rtol=0, atol=TOL["same_solution_nm"])
+    kinds = [r.status for r in ra]
+    assert "solved" in kinds and CLOSED_FORM_STATUS in kinds    # both kinds of step
+    assert kinds[0] == "solved"                  # the first move is limited: OSQP's
+    assert a.n_closed_form == kinds.count(CLOSED_FORM_STATUS) and b.n_closed_form == 0
+    assert {r.status for r in rb} == {"solved"}
+    assert not any(r.fallback for r in ra + rb)
+    assert np.max(np.abs(ta)) <= 0.3 + TOL["limit_nm"]
+    for r in ra:
+        if r.status == CLOSED_FORM_STATUS:
+            assert r.iterations == 0 and r.slack_max == 0.0
+
+
+def test_a_minimizer_that_breaks_a_limit_goes_to_osqp():
+    sys = toy_system()
+    free = MpcController(sys, tight(tau_max_nm=1e6, dtau_max_nm=1e6))
+    tau_free = free.step(np.zeros(4), 1.0).tau_nm      # the unconstrained first move
+    limited = MpcController(sys, tight(tau_max_nm=1e6, dtau_max_nm=0.5 * abs(tau_free)))
+    res = limited.step(np.zeros(4), 1.0)
+    assert abs(tau_free) > 0.5 * abs(tau_free) + 1e-9
+    assert res.status == "solved" and res.iterations > 0
+    assert res.tau_nm == pytest.approx(math.copysign(0.5 * abs(tau_free), tau_free),
+                                       abs=TOL["active_nm"])
+
+
+def test_the_closed_form_can_be_switched_off_and_on_while_running():
+    sys = toy_system()
+    ctrl = MpcController(sys, tight(tau_max_nm=1e6, dtau_max_nm=1e6))
+    x = np.array([0.01, 0.0, 1e-5, 0.0])
+    assert ctrl.step(x, 0.2, 0.0).status == CLOSED_FORM_STATUS
+    ctrl.update_solver_settings(unconstrained_first=False)
+    on_osqp = ctrl.step(x, 0.2, 0.0)
+    assert on_osqp.status == "solved" and on_osqp.iterations > 0
+    ctrl.update_solver_settings(unconstrained_first=True)
+    again = ctrl.step(x, 0.2, 0.0)
+    assert again.status == CLOSED_FORM_STATUS
+    assert again.tau_nm == pytest.approx(on_osqp.tau_nm, abs=TOL["same_solution_nm"])
+
+
+def test_a_singular_move_hessian_leaves_every_step_to_osqp():
+    sys = toy_system()
+    ctrl = MpcController(sys, tight(tau_max_nm=1e6, dtau_max_nm=1e6))
+    ctrl._qp.P_moves_inv = None             # as CondensedQp sets it for a singular block
+    res = ctrl.step(np.array([0.01, 0.0, 0.0, 0.0]), 0.2)
+    assert res.status == "solved" and ctrl.n_closed_form == 0

@@ -240,7 +240,9 @@ def test_small_sweep_on_local_cluster_then_rerun_computes_nothing(tmp_path, caps
     for k in METRIC_KEYS:
         assert row[k] == pytest.approx(direct[k], rel=REL_TOL), k
     assert not [r for r in rows if r["L1"] == 1.2][0]["stable"]  # the paper's unstable plant
-    assert row["qp_iterations_median"] > 0 and row["qp_solved_fraction"] > 0.9
+    # with no constraint active most periods take the QP's closed form (0 OSQP iterations)
+    assert row["qp_solved_fraction"] > 0.9 and row["qp_closed_form_fraction"] > 0.5
+    assert row["qp_iterations_max"] >= row["qp_iterations_median"] >= 0
     assert row["max_abs_torque_nm"] <= 5.0 + 1e-9
     for name in ("heatmap_settle_0p1mm_ms_L1_E.png", "summary_settle_0p02mm_ms.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

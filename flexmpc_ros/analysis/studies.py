@@ -22,6 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from flexmpc_ros.control.mpc import CLOSED_FORM_STATUS
 from flexmpc_ros.control.observer import KalmanObserver, ObserverConfig
 from flexmpc_ros.model.erls import FOLLOWER, ErlsModel
 from flexmpc_ros.params import PlantParams
@@ -199,6 +200,8 @@ def run_closed_loop(scenario: Scenario, label: str = "", group: str = "") -> dic
             "solve_time_p99_us": float(np.percentile(res.qp_solve_time_s, 99) * 1e6),
             "fallbacks": int(res.n_fallbacks),
             "solved_fraction": n_ok / len(res.qp_status) if res.qp_status else None,
+            "closed_form_fraction": (res.qp_status.count(CLOSED_FORM_STATUS) / len(res.qp_status)
+                                     if res.qp_status else None),
         }
     desc = scenario.describe()
     desc.pop("observer", None)

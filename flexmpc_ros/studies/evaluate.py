@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 
+from flexmpc_ros.control.mpc import CLOSED_FORM_STATUS
 from flexmpc_ros.sim.closedloop import Scenario, simulate
 from flexmpc_ros.sim.metrics import CHORD_KEYS, CHORD_PREFIX, METRIC_KEYS
 
@@ -26,6 +27,7 @@ RESULT_COLUMNS = METRIC_KEYS + CHORD_COLUMNS + (
     "qp_solve_time_p99_us",
     "qp_fallbacks",
     "qp_solved_fraction",
+    "qp_closed_form_fraction",
     "cpu_s",
     "wall_s",
     "worker",
@@ -61,11 +63,12 @@ def evaluate(scenario: Scenario) -> dict:
             qp_solve_time_p99_us=float(np.percentile(res.qp_solve_time_s, 99) * 1e6),
             qp_fallbacks=int(res.n_fallbacks),
             qp_solved_fraction=n_ok / len(res.qp_status),
+            qp_closed_form_fraction=res.qp_status.count(CLOSED_FORM_STATUS) / len(res.qp_status),
         )
     else:
         row.update(qp_iterations_median=None, qp_iterations_max=None,
                    qp_solve_time_median_us=None, qp_solve_time_p99_us=None, qp_fallbacks=None,
-                   qp_solved_fraction=None)
+                   qp_solved_fraction=None, qp_closed_form_fraction=None)
     row["cpu_s"] = time.process_time() - c0
     row["wall_s"] = time.perf_counter() - t0
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"

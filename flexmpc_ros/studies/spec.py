@@ -67,7 +67,7 @@ CONFIGS = {"mpc": MpcConfig, "observer": ObserverConfig, "pid": PidConfig}
 PLOT_VALUES = tuple(k for k in METRIC_KEYS if k != "stable") + tuple(
     CHORD_PREFIX + k for k in CHORD_KEYS) + (
     "qp_iterations_median", "qp_iterations_max", "qp_solve_time_median_us",
-    "qp_solve_time_p99_us", "cpu_s",
+    "qp_solve_time_p99_us", "qp_closed_form_fraction", "cpu_s",
 )
 DESIGNS = ("grid", "samples", "cases")
 TOP_KEYS = ("study", "description", "base", "plots") + DESIGNS

@@ -39,6 +39,7 @@ NULLABLE_KEYS = {
     "fault": "no plant fault",
     "qp": "not an MPC run",
     "solved_fraction": "no QP solved",
+    "closed_form_fraction": "no QP solved",
     "git_commit": "not run from a git checkout",
     "pid_vs_mpc_settle_0p02_ratio": "a settling time is null",
     "value": "a target's figure that is null (never settled / not reached)",

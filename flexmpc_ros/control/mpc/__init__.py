@@ -13,12 +13,13 @@ horizon the torque is held. The modules follow the algorithm:
 ``terminal``
     The terminal cost: the cost-to-go of an unconstrained infinite-horizon LQ tail.
 ``qp``
-    The quadratic program (cost, soft and hard constraints, decision-vector layout) and the
-    per-step vector kernels.
+    The quadratic program (cost, soft and hard constraints, decision-vector layout), the
+    per-step vector kernels and its closed form when no constraint is active.
 ``backend``
     The OSQP problem: set up once, vectors updated each step, warm-started, status checked.
 ``controller``
-    :class:`MpcController`: the step and its fallback (a failed solve, a rejected update or a
+    :class:`MpcController`: the step (the QP's unconstrained minimizer when it meets every
+    constraint, OSQP otherwise) and its fallback (a failed solve, a rejected update or a
     non-finite result applies the next move of the last successful plan, clamped to the
     limits).
 """
@@ -31,7 +32,7 @@ from flexmpc_ros.control.mpc.config import (
     WEIGHT_FIELDS,
     MpcConfig,
 )
-from flexmpc_ros.control.mpc.controller import MpcController, MpcResult
+from flexmpc_ros.control.mpc.controller import CLOSED_FORM_STATUS, MpcController, MpcResult
 from flexmpc_ros.control.mpc.prediction import prediction_maps, prediction_matrices
 from flexmpc_ros.control.mpc.terminal import (
     TERMINAL_STATE_REG,
@@ -41,6 +42,7 @@ from flexmpc_ros.control.mpc.terminal import (
 )
 
 __all__ = [
+    "CLOSED_FORM_STATUS",
     "LIMIT_FIELDS",
     "OSQP_INFTY",
     "QP_VARIABLES",

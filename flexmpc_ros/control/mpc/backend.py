@@ -99,6 +99,10 @@ class OsqpBackend:
         """New values of ``triu(P)`` and ``A`` on their setup patterns."""
         self._solver.update(Px=Px, Ax=Ax)
 
+    def warm_start_primal(self, x: np.ndarray) -> None:
+        """Warm start from the primal point ``x`` (the duals stay)."""
+        self._solver.warm_start(x=x)
+
     def reset_warm_start(self) -> None:
         """Warm start from zero primal and dual variables."""
         self._solver.warm_start(x=np.zeros(self.nv), y=np.zeros(self.m))

@@ -99,6 +99,10 @@ class MpcConfig:
                                     "measured setup time)", "", 1, 10**6)
     polish: bool = _f(False, "OSQP solution polishing (exact active set; slower)")
     warm_start: bool = _f(True, "warm-start OSQP from its previous solution")
+    unconstrained_first: bool = _f(True, "try the QP's unconstrained minimizer first: when it "
+                                   "meets every constraint it is the QP's exact solution and "
+                                   "OSQP is not called (status 'solved, no constraint "
+                                   "active'); false: OSQP every period")
     qp_variables: str = _f("levels", "the solver's variables: 'levels' (the torques "
                            "tau(k..k+hc-1)), 'moves' (dtau) or 'whitened' (R dtau, 2H = R^T R)",
                            choices=QP_VARIABLES)
@@ -140,7 +144,9 @@ WEIGHT_FIELDS = ("w_q", "w_u10", "w_dtau", "w_tau", "soft_q_l1", "soft_q_l2", "s
                  "soft_u10_l2", "terminal_scale", "terminal_r")
 #: Config fields :meth:`MpcController.update_limits` may change.
 LIMIT_FIELDS = ("tau_max_nm", "dtau_max_nm", "q_min_rad", "q_max_rad", "u10_max_m")
-#: Config fields :meth:`MpcController.update_solver_settings` may change, with OSQP's names.
+#: Config fields :meth:`MpcController.update_solver_settings` may change, with OSQP's names
+#: (None: the controller's own, not OSQP's).
 SOLVER_FIELDS = {"eps_abs": "eps_abs", "eps_rel": "eps_rel", "max_iter": "max_iter",
                  "time_limit_s": "time_limit", "check_termination": "check_termination",
-                 "alpha": "alpha", "polish": "polishing", "warm_start": "warm_starting"}
+                 "alpha": "alpha", "polish": "polishing", "warm_start": "warm_starting",
+                 "unconstrained_first": None}

@@ -16,9 +16,17 @@ from flexmpc_ros.control.mpc.backend import (
 )
 from flexmpc_ros.control.mpc.config import LIMIT_FIELDS, SOLVER_FIELDS, WEIGHT_FIELDS, MpcConfig
 from flexmpc_ros.control.mpc.prediction import PredictionMaps, prediction_maps
-from flexmpc_ros.control.mpc.qp import CondensedQp, assemble_qp_vectors, plan_moves
+from flexmpc_ros.control.mpc.qp import (
+    CondensedQp,
+    assemble_qp_vectors,
+    plan_moves,
+    unconstrained_solution,
+)
 from flexmpc_ros.control.mpc.terminal import TerminalCost
 from flexmpc_ros.model.linear import LinearSystem
+
+#: :attr:`MpcResult.status` of a step solved in closed form (``MpcConfig.unconstrained_first``)
+CLOSED_FORM_STATUS = "solved, no constraint active"
 
 
 @dataclass(slots=True)
@@ -37,12 +45,14 @@ class MpcResult:
     dtau_plan_nm : ndarray, shape ``(hc,)``
         Torque moves of the plan in force (the fallback's shifted plan after a failure) [N m].
     status : str
-        OSQP's status text (``"solved"``, ``"maximum iterations reached"``, ...) or
-        ``"invalid input"`` when the step was not attempted.
+        OSQP's status text (``"solved"``, ``"maximum iterations reached"``, ...),
+        :data:`CLOSED_FORM_STATUS` when no constraint was active and the step took the QP's
+        exact solution in closed form (``MpcConfig.unconstrained_first``), or ``"invalid
+        input"`` when the step was not attempted.
     iterations : int
-        ADMM iterations of this solve (0 when not attempted).
+        ADMM iterations of this solve (0 when not attempted or solved in closed form).
     solve_time_s : float
-        Wall time of vector update plus solve [s].
+        Wall time of the closed form, or of OSQP's vector update and solve [s].
     fallback : bool
         True when the shifted previous plan was applied instead of a fresh solution.
     slack_max : float
@@ -210,7 +220,9 @@ class MpcController:
         self.n_fallbacks = 0
         self.consecutive_failures = 0
         self.n_invalid_inputs = 0
+        self.n_closed_form = 0          # steps solved by unconstrained_solution, not OSQP
         self._solver.reset_warm_start()
+        self._osqp_behind = False       # OSQP has not seen the closed-form steps since its last
 
     def _build_prediction(self) -> None:
         """Prediction maps of outputs and torques in ``s = [x_hat, tau_prev]`` and ``dU``."""
@@ -258,6 +270,7 @@ class MpcController:
         self._build_qp()
         self._solver.update_matrices(self._qp.P_csc()[0], self._qp.A_csc()[0])
         self._solver.reset_warm_start()
+        self._osqp_behind = False
 
     def update_limits(self, **limits: float) -> None:
         """Change constraint limits; effective from the next :meth:`step`.
@@ -282,6 +295,7 @@ class MpcController:
         self._build_qp()
         if (self._qp.has_q, self._qp.has_u) != old:
             self._setup_solver()
+            self._osqp_behind = False
 
     def update_solver_settings(self, **settings) -> None:
         """Change OSQP settings that need no new setup; effective from the next :meth:`step`.
@@ -296,10 +310,12 @@ class MpcController:
         if bad:
             raise ValueError(f"update_solver_settings takes {tuple(SOLVER_FIELDS)}, got {bad}")
         self._cfg = replace(self._cfg, **settings)
-        changed = {SOLVER_FIELDS[k]: getattr(self._cfg, k) for k in settings}
+        changed = {SOLVER_FIELDS[k]: getattr(self._cfg, k) for k in settings
+                   if SOLVER_FIELDS[k] is not None}
         if "time_limit" in changed and changed["time_limit"] <= 0:
             changed["time_limit"] = NO_TIME_LIMIT_S
-        self._solver.update_settings(**changed)
+        if changed:
+            self._solver.update_settings(**changed)
 
     def step(self, x_hat, q_ref_rad, u_prev_nm: float | None = None,
              first_range_nm: tuple[float, float] | None = None) -> MpcResult:
@@ -403,9 +419,19 @@ class MpcController:
         t0 = time.perf_counter()
         # every other row has l <= u by construction; this one depends on first_range_nm
         err = DATA_VALIDATION_ERROR if lo[hc] > up[hc] else 0
-        if not err:
-            err = self._solver.update_vectors(qv, lo, up)
-        status_val, status, iters, sol = self._solver.solve()
+        if (not err and self._cfg.unconstrained_first and qp.P_moves_inv is not None
+                and unconstrained_solution(qp.P_moves_inv, qp.qv_head, qp.A_moves, lo, up,
+                                           qp.sol_closed_form)):
+            status_val, status, iters, sol = SOLVED[0], CLOSED_FORM_STATUS, 0, qp.sol_closed_form
+            self._osqp_behind = True
+            self.n_closed_form += 1
+        else:
+            if not err:
+                if self._osqp_behind:       # OSQP's last point is older than the plan
+                    self._solver.warm_start_primal(qp.sol_closed_form)  # this step's minimizer
+                    self._osqp_behind = False
+                err = self._solver.update_vectors(qv, lo, up)
+            status_val, status, iters, sol = self._solver.solve()
         solve_time = time.perf_counter() - t0
 
         # the plan's moves, None if the solution is not finite (v goes into z for y_pred)

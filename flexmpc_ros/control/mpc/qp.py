@@ -132,6 +132,33 @@ def plan_moves(M, sol, z, v0):
     return du
 
 
+@numba.njit(cache=True, nogil=True)
+def unconstrained_solution(P_moves_inv, qv_head, A_moves, lo, up, sol):
+    """The QP's minimizer if no constraint is active: ``sol = [-P_mm^-1 q_m, 0 (slacks)]``
+    (in place), and True if it meets every row, ``lo <= A_moves v <= up``; False (``sol``
+    partly written) if a row is violated or a value is not finite.
+
+    Then it is the QP's exact solution: the cost is strictly convex in the torque variables,
+    the slacks are not coupled to them in ``P``, and at zero slack the slacks' cost gradient
+    (their l1 weights) is non-negative, so the point meets the optimality conditions with every
+    multiplier zero but those of the slacks' bounds."""
+    hc = P_moves_inv.shape[0]
+    for i in range(hc):
+        s = 0.0
+        for j in range(hc):
+            s -= P_moves_inv[i, j] * qv_head[j]
+        sol[i] = s
+    for i in range(hc, sol.shape[0]):
+        sol[i] = 0.0
+    for r in range(A_moves.shape[0]):
+        s = 0.0
+        for j in range(hc):
+            s += A_moves[r, j] * sol[j]
+        if not (lo[r] <= s <= up[r]):       # also False for NaN
+            return False
+    return True
+
+
 class CondensedQp:
     """Cost, constraint rows and bound constants of the QP for one configuration.
 
@@ -307,6 +334,18 @@ class CondensedQp:
         self.P_dense = Pd
         self.tau_max = tmax
         self.dtau_max = dmax
+        # the closed form used when no constraint is active (unconstrained_solution): the
+        # inverse of the torque variables' Hessian block and their columns of A; None if that
+        # block is not positive definite (then every step goes to OSQP)
+        try:
+            np.linalg.cholesky(Pm)
+            self.P_moves_inv = np.ascontiguousarray(np.linalg.inv(Pm))
+        except np.linalg.LinAlgError:
+            self.P_moves_inv = None
+        self.A_moves = np.ascontiguousarray(self.A[:, :hc])
+        self.sol_closed_form = np.zeros(nv)
+        unconstrained_solution(np.eye(hc), np.zeros(hc), self.A_moves, np.zeros(self.n_rows),
+                               np.zeros(self.n_rows), np.zeros(nv))  # compiled now
 
     def P_csc(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """CSC data, row indices and column pointers of triu(P) on its fixed pattern."""

@@ -374,9 +374,10 @@ REGISTRY: dict[str, FaultCase] = {c.name: c for c in (
                              ("observer", "invalid_measurements"), ("pid", "held_outputs"))),
     ParameterFault(name="solver-trouble", node="controller", mpc_only=True, default_down_s=0.3,
                    # the iteration limit alone would not do: at rest the warm start, or even
-                   # the cold start, is within the usual tolerances
+                   # the cold start, is within the usual tolerances; and with no constraint
+                   # active the step would not call OSQP at all
                    values={"mpc.max_iter": 1, "mpc.warm_start": False, "mpc.eps_abs": 1e-15,
-                           "mpc.eps_rel": 0.0},
+                           "mpc.eps_rel": 0.0, "mpc.unconstrained_first": False},
                    counters=(("controller", "fallbacks"),),
                    peak_counters=(("controller", "consecutive_failures"),)),
     BadParameters(name="bad-parameters", node="controller", mpc_only=True, default_down_s=0.0,
