@@ -222,7 +222,7 @@ class MpcController:
         self.n_invalid_inputs = 0
         self.n_closed_form = 0          # steps solved by unconstrained_solution, not OSQP
         self._solver.reset_warm_start()
-        self._osqp_behind = False       # OSQP has not seen the closed-form steps since its last
+        self._osqp_behind = False       # True: closed-form steps since OSQP's last solve
 
     def _build_prediction(self) -> None:
         """Prediction maps of outputs and torques in ``s = [x_hat, tau_prev]`` and ``dU``."""
