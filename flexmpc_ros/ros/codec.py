@@ -200,8 +200,9 @@ class FixedJointState:
     The small messages of the 1 kHz control path (measurement, torque command) always have the
     same layout, so one precompiled :class:`struct.Struct` writes or reads a whole message:
     the constant runs (encapsulation, names, lengths and padding) as byte fields, the stamp
-    and the values as numbers. That takes about a fifth of :meth:`JointStateCodec.encode` /
-    ``decode``'s time, which build and return numpy arrays; the bytes are the same.
+    and the values as numbers. That takes less than half the time of
+    :meth:`JointStateCodec.encode` and ``decode``, which build and return numpy arrays; the
+    bytes are the same.
 
     Parameters
     ----------

@@ -2,14 +2,13 @@
 
 What one 1 kHz hop costs on this machine with nothing of ours in it, measured the way the
 graph runs: the same executor (``EventsExecutor``, via :func:`~flexmpc_ros.ros.node.run_node`),
-pre-serialized JointState bytes of the measurement's layout (packed as the plant packs
-them), the QoS of the measurement topic,
-the launcher's environment (leased domain, localhost discovery, the Fast DDS profile) and
-its realtime scheduling: ``ping`` stands in for the plant and ``pong`` for the composed
-observer and controller, each with that process's SCHED_FIFO priority (where permitted) and
-CPU. Without the same scheduling the relay's round trip depends on where the kernel puts the
-two processes (on this 2-core host 145 to 240 us from one run to the next) more than on the
-middleware.
+pre-serialized JointState bytes of the measurement's layout (packed as the plant packs them),
+the QoS of the measurement topic, the launcher's environment (leased domain, localhost
+discovery, the Fast DDS profile) and its realtime scheduling: ``ping`` stands in for the plant
+and ``pong`` for the composed observer and controller, each with that process's SCHED_FIFO
+priority (where permitted) and CPU. Scheduled otherwise, the relay's round trip depends on
+where the kernel puts the two processes more than on the middleware (docs/design.md, "The
+realtime budget").
 
 * ``ping``: a 1 kHz steady timer publishes a message stamped with the wall clock on
   ``floor/ping`` and takes the answers on ``floor/pong``; the round trip of each answer is
@@ -140,8 +139,8 @@ def measure_floor(duration_s: float = 5.0, *, reliability: str = "reliable", dep
 
     with lease_domain() as lease:
         env = child_env(lease.domain_id)
-        args = [str(duration_s), str(warmup_s), reliability, str(depth), str(int(rt_priority or 0)),
-                "1" if pin else "0"]
+        args = [str(duration_s), str(warmup_s), reliability, str(depth),
+                str(int(rt_priority or 0)), "1" if pin else "0"]
         pong = subprocess.Popen([python, "-m", __name__, "pong", *args], env=env,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 stdin=subprocess.DEVNULL)

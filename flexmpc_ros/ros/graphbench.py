@@ -10,16 +10,15 @@
 3. the floor again;
 4. a short lockstep MPC run, for its plant steps per wall second.
 
-The floor is measured on both sides of the graph because this shared host changes speed
-over tens of seconds: one floor's median round trip differs from the next by up to a third,
-so a ratio to a floor taken only before the graph says as much about the host's phase as
-about the graph. The ratio's reference is the mean of the two medians. Both floors run
-without the ``load`` (the graph's processes have SCHED_FIFO priority, the relay's do not).
-
 and reports per process the CPU per 1 ms period (cores x 1 ms), the per-node step times the
 nodes report on ``/diagnostics`` (observer update, MPC step, QP solve), the deadline figures
 of the recording, and the graph's measurement-to-command latency as a ratio to the floor's
 round trip.
+
+The floor is measured on both sides of the graph because a shared host changes speed over
+tens of seconds: a ratio to a floor taken only before the graph says as much about the
+host's phase as about the graph. The ratio's reference is the mean of the two medians. Both
+floors run without the ``load``: the reference is the middleware on the idle machine.
 """
 from __future__ import annotations
 

@@ -24,8 +24,9 @@ Modes (parameter ``mode``, read-only):
     in-process simulation whatever the machine's load.
 ``realtime``
     A 1 kHz wall-clock timer; each tick applies the command in force (zero-order hold),
-    publishes (at control instants) the measurement stamped with the tick's wall time, and
-    integrates one period. A valid command takes effect at the control instant after the
+    publishes (at control instants) the measurement stamped with the wall time at which its
+    reading is taken (the tick's stamp; ``plant_state`` carries the same), and integrates one
+    period. A valid command takes effect at the control instant after the
     measurement it answers (at 1 kHz the next tick): one control period of delay, which the
     observer (``input_delay_steps = 1``) and the MPC (``delay_steps = 1``) are told of. A
     command arriving after the instant that should have applied it is *late*. If the newest
