@@ -22,7 +22,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from flexmpc_ros.control.mpc import CLOSED_FORM_STATUS
 from flexmpc_ros.control.observer import KalmanObserver, ObserverConfig
 from flexmpc_ros.model.erls import FOLLOWER, ErlsModel
 from flexmpc_ros.params import PlantParams
@@ -190,19 +189,7 @@ def run_closed_loop(scenario: Scenario, label: str = "", group: str = "") -> dic
     t0 = time.perf_counter()
     res = simulate(scenario)
     u9 = res.outputs[:, 2]                  # u9_local of every sample
-    qp = None
-    if res.qp_iterations is not None and len(res.qp_iterations):
-        n_ok = sum(1 for s in res.qp_status if "solved" in str(s).lower())
-        qp = {
-            "iterations_median": float(np.median(res.qp_iterations)),
-            "iterations_max": int(np.max(res.qp_iterations)),
-            "solve_time_median_us": float(np.median(res.qp_solve_time_s) * 1e6),
-            "solve_time_p99_us": float(np.percentile(res.qp_solve_time_s, 99) * 1e6),
-            "fallbacks": int(res.n_fallbacks),
-            "solved_fraction": n_ok / len(res.qp_status) if res.qp_status else None,
-            "closed_form_fraction": (res.qp_status.count(CLOSED_FORM_STATUS) / len(res.qp_status)
-                                     if res.qp_status else None),
-        }
+    qp = res.qp_statistics()
     desc = scenario.describe()
     desc.pop("observer", None)
     return {

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import numpy as np
 
 from flexmpc_ros.config import preset
-from flexmpc_ros.control.mpc import MpcConfig, MpcController
+from flexmpc_ros.control.mpc import CLOSED_FORM_STATUS, MpcConfig, MpcController
 from flexmpc_ros.control.observer import KalmanObserver, ObserverConfig
 from flexmpc_ros.control.pid import PidConfig, PidController
 from flexmpc_ros.model.erls import VIBRATION_OUTPUTS, ErlsModel
@@ -269,16 +269,34 @@ class SimResult:
     outputs: np.ndarray | None = None   # (N+1, 5) PlantSnapshot.outputs of every sample
     charts: list = field(default_factory=list)   # the ERLS chart of each sample
 
+    def qp_statistics(self) -> dict | None:
+        """The QP's figures over every control period: iteration median and maximum,
+        solve-time median and p99 [us], fallbacks, and the fractions of periods solved and
+        solved in closed form; None without an MPC period."""
+        its = self.qp_iterations
+        if its is None or not len(its):
+            return None
+        n = len(self.qp_status)
+        return {
+            "iterations_median": float(np.median(its)),
+            "iterations_max": int(np.max(its)),
+            "solve_time_median_us": float(np.median(self.qp_solve_time_s) * 1e6),
+            "solve_time_p99_us": float(np.percentile(self.qp_solve_time_s, 99) * 1e6),
+            "fallbacks": int(self.n_fallbacks),
+            "solved_fraction": sum("solved" in str(s).lower() for s in self.qp_status) / n,
+            "closed_form_fraction": self.qp_status.count(CLOSED_FORM_STATUS) / n,
+        }
+
     def summary(self) -> dict:
         out = dict(self.metrics)
         out.update(self.scenario.describe())
         out.pop("mpc", None)
         out.pop("observer", None)
         out.pop("pid", None)
-        if self.qp_iterations is not None and len(self.qp_iterations):
-            out["qp_iterations_median"] = float(np.median(self.qp_iterations))
-            out["qp_solve_time_median_us"] = float(np.median(self.qp_solve_time_s) * 1e6)
-            out["qp_fallbacks"] = int(self.n_fallbacks)
+        qp = self.qp_statistics()
+        if qp is not None:
+            for k in ("iterations_median", "solve_time_median_us", "fallbacks"):
+                out[f"qp_{k}"] = qp[k]
         out["fault"] = self.fault
         return out
 

@@ -11,23 +11,20 @@ import time
 
 import numpy as np
 
-from flexmpc_ros.control.mpc import CLOSED_FORM_STATUS
 from flexmpc_ros.sim.closedloop import Scenario, simulate
 from flexmpc_ros.sim.metrics import CHORD_KEYS, CHORD_PREFIX, METRIC_KEYS
 
 #: The chord block's metrics (:func:`flexmpc_ros.sim.metrics.chord_metrics`).
 CHORD_COLUMNS = tuple(CHORD_PREFIX + k for k in CHORD_KEYS)
+#: The row's QP columns: :meth:`SimResult.qp_statistics` with a ``qp_`` prefix.
+QP_COLUMNS = ("qp_iterations_median", "qp_iterations_max", "qp_solve_time_median_us",
+              "qp_solve_time_p99_us", "qp_fallbacks", "qp_solved_fraction",
+              "qp_closed_form_fraction")
 #: The result columns of a row, in table order (inputs come before them).
 RESULT_COLUMNS = METRIC_KEYS + CHORD_COLUMNS + (
     "fault",
     "max_abs_tau_cmd_nm",
-    "qp_iterations_median",
-    "qp_iterations_max",
-    "qp_solve_time_median_us",
-    "qp_solve_time_p99_us",
-    "qp_fallbacks",
-    "qp_solved_fraction",
-    "qp_closed_form_fraction",
+) + QP_COLUMNS + (
     "cpu_s",
     "wall_s",
     "worker",
@@ -53,22 +50,9 @@ def evaluate(scenario: Scenario) -> dict:
     row["fault"] = res.fault
     row["max_abs_tau_cmd_nm"] = float(np.max(np.abs(res.tau_cmd_nm))) if res.tau_cmd_nm.size \
         else 0.0
-    its = res.qp_iterations
-    if its is not None and len(its):
-        n_ok = sum(1 for s in res.qp_status if "solved" in str(s).lower())
-        row.update(
-            qp_iterations_median=float(np.median(its)),
-            qp_iterations_max=int(np.max(its)),
-            qp_solve_time_median_us=float(np.median(res.qp_solve_time_s) * 1e6),
-            qp_solve_time_p99_us=float(np.percentile(res.qp_solve_time_s, 99) * 1e6),
-            qp_fallbacks=int(res.n_fallbacks),
-            qp_solved_fraction=n_ok / len(res.qp_status),
-            qp_closed_form_fraction=res.qp_status.count(CLOSED_FORM_STATUS) / len(res.qp_status),
-        )
-    else:
-        row.update(qp_iterations_median=None, qp_iterations_max=None,
-                   qp_solve_time_median_us=None, qp_solve_time_p99_us=None, qp_fallbacks=None,
-                   qp_solved_fraction=None, qp_closed_form_fraction=None)
+    qp = res.qp_statistics()
+    for k in QP_COLUMNS:
+        row[k] = None if qp is None else qp[k.removeprefix("qp_")]
     row["cpu_s"] = time.process_time() - c0
     row["wall_s"] = time.perf_counter() - t0
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"

@@ -135,8 +135,9 @@ def plan_moves(M, sol, z, v0):
 @numba.njit(cache=True, nogil=True)
 def unconstrained_solution(P_moves_inv, qv_head, A_moves, lo, up, sol):
     """The QP's minimizer if no constraint is active: ``sol = [-P_mm^-1 q_m, 0 (slacks)]``
-    (in place), and True if it meets every row, ``lo <= A_moves v <= up``; False (``sol``
-    partly written) if a row is violated or a value is not finite.
+    (in place), and True if it meets every row, ``lo <= A_moves v <= up``; False if a row is
+    violated or a value is not finite (``sol`` holds the minimizer all the same: the
+    controller warm-starts OSQP from it).
 
     Then it is the QP's exact solution: the cost is strictly convex in the torque variables,
     the slacks are not coupled to them in ``P``, and at zero slack the slacks' cost gradient
