@@ -24,6 +24,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..recording import topics
 from ..recording.messages import NS_PER_S
 
 CDR_LE = b"\x00\x01\x00\x00"
@@ -265,6 +266,13 @@ class FixedJointState:
             if fields[j] != run:
                 return None
         return (fields[1] * NS_PER_S + fields[2], *[fields[j] for j in self._value_fields])
+
+
+_N_MEAS = len(topics.MEASUREMENT_NAMES)
+#: The plant's measurement as it publishes it: a position and an effort per joint.
+MEASUREMENT_LAYOUT = JointStateCodec(topics.MEASUREMENT_NAMES).fixed((_N_MEAS, 0, _N_MEAS))
+#: A controller's torque command: one effort.
+COMMAND_LAYOUT = JointStateCodec(topics.COMMAND_NAMES).fixed((0, 0, 1))
 
 
 class DecodedJointState:

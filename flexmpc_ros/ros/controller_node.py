@@ -51,7 +51,7 @@ from ..control.mpc import LIMIT_FIELDS, SOLVER_FIELDS, WEIGHT_FIELDS
 from ..recording import content, topics
 from ..recording.content import state_from_estimate
 from ..sim.loop import SAFE_COMMANDS, MpcStep
-from .codec import CdrError, JointStateCodec
+from .codec import COMMAND_LAYOUT, CdrError, JointStateCodec
 from .diagnostics import ERROR, OK, WARN, CounterReport, Diagnostics, endpoint_counts, publish_due
 from .inputs import ReferenceInput
 from .node import MODES, FlexNode, run_node, wall_ns
@@ -95,7 +95,6 @@ class ControllerBase(FlexNode):
         """Publisher, reference and input; ``local_input``: the input is handed over
         in-process (no subscription); ``command_sink(stamp, tau)`` gets every command right
         after it is published."""
-        self.cmd_layout = JointStateCodec(topics.COMMAND_NAMES).fixed((0, 0, 1))
         qo = QOS_OVERRIDES()
         self.pub_cmd = self.create_publisher(
             JointState, topics.node_topic(topics.TORQUE_COMMAND),
@@ -168,7 +167,7 @@ class ControllerBase(FlexNode):
     def _send(self, command) -> None:
         """Publish ``command`` (:class:`~flexmpc_ros.sim.loop.Command`), then hand it to the
         composed observer."""
-        self.pub_cmd.publish(self.cmd_layout.pack(command.stamp_ns, command.tau_nm))
+        self.pub_cmd.publish(COMMAND_LAYOUT.pack(command.stamp_ns, command.tau_nm))
         if self._command_sink is not None:
             self._command_sink(command.stamp_ns, command.tau_nm)
         self.n_cmd += 1

@@ -30,7 +30,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from ..recording import topics
-from .codec import JointStateCodec
+from .codec import MEASUREMENT_LAYOUT, JointStateCodec
 
 PING, PONG = "floor/ping", "floor/pong"
 _NAMES = topics.MEASUREMENT_NAMES
@@ -54,7 +54,6 @@ def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth
         def __init__(self):
             super().__init__("floor_ping")
             self.codec = JointStateCodec(_NAMES)
-            self.layout = self.codec.fixed((len(_NAMES), 0, len(_NAMES)))  # as the plant's
             self.pub = self.create_publisher(JointState, PING, pub_profile)
             self.sub = self.create_subscription(JointState, PONG, self._on_pong, profile,
                                                 raw=True)
@@ -69,7 +68,7 @@ def _node(role: str, duration_s: float, warmup_s: float, reliability: str, depth
                 self.finished = True
                 return
             if self.sub.get_publisher_count() > 0:
-                self.pub.publish(self.layout.pack(wall_ns(), 0.1, 1e-4, 0.0, 0.0, 0.0, 0.0))
+                self.pub.publish(MEASUREMENT_LAYOUT.pack(wall_ns(), 0.1, 1e-4, 0.0, 0.0, 0.0, 0.0))
 
         def _on_pong(self, data: bytes):
             now = wall_ns()

@@ -47,7 +47,7 @@ from sensor_msgs.msg import JointState
 from ..config import validate_fields
 from ..recording import content, topics
 from ..sim.loop import ObserverStep
-from .codec import CdrError, JointStateCodec
+from .codec import MEASUREMENT_LAYOUT, CdrError, JointStateCodec
 from .diagnostics import OK, WARN, CounterReport, Diagnostics, endpoint_counts, publish_due
 from .node import MODES, FlexNode, run_node, wall_ns
 from .params import ConfigParameters, ScenarioParameters
@@ -121,9 +121,9 @@ class ObserverNode(FlexNode):
         self.est_layout = content.StateEstimateLayout(self.nominal, self.observer)
         self.est_names = self.est_layout.names
         self.meas_codec = JointStateCodec(topics.MEASUREMENT_NAMES)
-        n_meas = len(topics.MEASUREMENT_NAMES)
-        self.meas_layout = self.meas_codec.fixed((n_meas, 0, n_meas))
-        self._u_field = 1 + scenario.measured_index     # of the vibration output used
+        # fields of MEASUREMENT_LAYOUT.unpack: the stamp, the positions, then the efforts
+        self._u_field = 1 + scenario.measured_index     # the vibration output used
+        self._tau_field = 1 + len(topics.MEASUREMENT_NAMES)   # the torque in force
         self.cmd_codec = JointStateCodec(topics.COMMAND_NAMES)
         self.est_codec = JointStateCodec(self.est_names)
 
@@ -196,14 +196,14 @@ class ObserverNode(FlexNode):
             self.n_bad_commands += 1
 
     def _on_measurement(self, data: bytes) -> None:
-        v = self.meas_layout.unpack(data)     # the plant's layout, parsed without numpy
+        v = MEASUREMENT_LAYOUT.unpack(data)   # the plant's layout, parsed without numpy
         if v is None:
             parsed = self._parse_measurement(data)
             if parsed is None:
                 return
             stamp, y, tau = parsed
         else:
-            stamp, y, tau = v[0], np.array((v[1], v[self._u_field])), v[4]
+            stamp, y, tau = v[0], np.array((v[1], v[self._u_field])), v[self._tau_field]
         self.last_rx = time.monotonic()
         self._t_step = time.perf_counter()
         self.observer_step.measurement(stamp, y, tau, self._now_ns())

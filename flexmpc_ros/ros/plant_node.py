@@ -69,7 +69,14 @@ from std_srvs.srv import Trigger
 
 from ..config import validate_fields
 from ..recording import content, topics
-from .codec import CDR_LE, CdrError, JointStateCodec, split_stamp
+from .codec import (
+    CDR_LE,
+    COMMAND_LAYOUT,
+    MEASUREMENT_LAYOUT,
+    CdrError,
+    JointStateCodec,
+    split_stamp,
+)
 from .diagnostics import ERROR, OK, WARN, CounterReport, Diagnostics, endpoint_counts, publish_due
 from .node import MODES, FlexNode, run_node, wall_ns
 from .params import ConfigParameters, ScenarioParameters
@@ -190,12 +197,9 @@ class PlantNode(FlexNode):
         self.kc = self.scenario.ticks_per_control
         self.tau_max = float(self.scenario.tau_max_nm)
 
-        n_meas = len(topics.MEASUREMENT_NAMES)
-        self.meas_layout = JointStateCodec(topics.MEASUREMENT_NAMES).fixed((n_meas, 0, n_meas))
         self.state_layout = content.PlantStateLayout(self.model)
         self.state_codec = JointStateCodec(self.state_layout.names)
         self.cmd_codec = JointStateCodec(topics.COMMAND_NAMES)
-        self.cmd_layout = self.cmd_codec.fixed((0, 0, 1))
         qo = QOS_OVERRIDES()
         md = cfg.mode
         self.pub_meas = self.create_publisher(
@@ -336,7 +340,7 @@ class PlantNode(FlexNode):
     def _on_command(self, data: bytes) -> None:
         self.n_received += 1
         recv_ns = wall_ns()
-        v = self.cmd_layout.unpack(data)      # the controllers' layout, parsed without numpy
+        v = COMMAND_LAYOUT.unpack(data)      # the controllers' layout, parsed without numpy
         if v is None:
             try:
                 m = self.cmd_codec.decode(data)
@@ -416,7 +420,7 @@ class PlantNode(FlexNode):
         values = (*y.tolist(), self.u, 0.0, 0.0)
         if stamp_ns is None:
             stamp_ns = wall_ns()
-        self.pub_meas.publish(self.meas_layout.pack(stamp_ns, *values))
+        self.pub_meas.publish(MEASUREMENT_LAYOUT.pack(stamp_ns, *values))
         self.stamp_tick[stamp_ns] = tick
         if len(self.stamp_tick) > 4096:
             self.stamp_tick.popitem(last=False)
