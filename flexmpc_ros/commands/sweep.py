@@ -118,7 +118,7 @@ def run(args) -> int:
 
 
 def _run(args, study, points) -> int:
-    from flexmpc_ros.studies.engine import PointFailed, dask_client, run_points
+    from flexmpc_ros.studies.engine import DaskSession, PointFailed, run_points
     from flexmpc_ros.studies.store import ResultStore
     from flexmpc_ros.studies.table import write_table
 
@@ -129,33 +129,41 @@ def _run(args, study, points) -> int:
         print(f"flexmpc sweep: results store in {out}: {exc}", file=sys.stderr)
         return 1
     t0 = time.perf_counter()
-    with store:
-        n_missing = sum(p.key not in store for p in points)
-        print(f"study {study.name}: {len(points)} points, {len(points) - n_missing} stored, "
-              f"{n_missing} to compute", file=sys.stderr)
-        stats = None
-        if n_missing:
-            try:
-                with dask_client(args.scheduler, args.workers) as client:
-                    stats = run_points(points, store, client, desc=study.name,
+    closing = None      # the cluster closes while the table and the plots are written
+    try:
+        with store:
+            n_missing = sum(p.key not in store for p in points)
+            print(f"study {study.name}: {len(points)} points, {len(points) - n_missing} "
+                  f"stored, {n_missing} to compute", file=sys.stderr)
+            stats = None
+            if n_missing:
+                try:
+                    session = DaskSession(args.scheduler, args.workers)
+                except ConnectionError as exc:
+                    print(f"flexmpc sweep: {exc}", file=sys.stderr)
+                    return 1
+                try:
+                    stats = run_points(points, store, session.client, desc=study.name,
                                        progress=not args.no_progress)
-            except ConnectionError as exc:
-                print(f"flexmpc sweep: {exc}", file=sys.stderr)
-                return 1
-            except PointFailed as exc:
-                print(f"flexmpc sweep: {exc}", file=sys.stderr)
-                return 1
-        results = dict(store.rows)
-    table = write_table(points, results, out / f"table.{args.format}", args.format)
-    from flexmpc_ros.studies.table import rows as table_rows
+                except PointFailed as exc:
+                    print(f"flexmpc sweep: {exc}", file=sys.stderr)
+                    return 1
+                finally:
+                    closing = session.close_behind()
+            results = dict(store.rows)
+        table = write_table(points, results, out / f"table.{args.format}", args.format)
+        from flexmpc_ros.studies.table import rows as table_rows
 
-    _, rows = table_rows(points, results)
-    plots = [] if args.no_plots else _plots(study, rows, out)
-    from flexmpc_ros.studies.corners import corner_table
+        _, rows = table_rows(points, results)
+        plots = [] if args.no_plots else _plots(study, rows, out)
+        from flexmpc_ros.studies.corners import corner_table
 
-    corners = corner_table(study, rows)
-    if corners:
-        (out / "corners.md").write_text(corners)
+        corners = corner_table(study, rows)
+        if corners:
+            (out / "corners.md").write_text(corners)
+    finally:
+        if closing is not None:
+            closing.join()
     n_unstable = sum(not r["stable"] for r in rows)
     doc = {
         "study": study.name,
