@@ -64,12 +64,10 @@ def _fmt(v) -> str:
     return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
 
 
-def _plot_jobs(study, rows) -> list[tuple[str, object, tuple, dict]]:
-    """The study's maps and its summary as ``(file name, plot function, args, kwargs)``; the
-    function takes the file's path after ``args``."""
+def _plots(study, rows, out: Path) -> list[str]:
     from flexmpc_ros.analysis.maps import heatmap_grid, plot_heatmap, plot_summary
 
-    jobs = []
+    files = []
     axes = {a.name: a for a in study.axes}
     for h in study.plots:
         at = dict(h.at)
@@ -80,42 +78,18 @@ def _plot_jobs(study, rows) -> list[tuple[str, object, tuple, dict]]:
         if free:
             parts.append(f"worst case over {', '.join(free)}")
         name = f"heatmap_{h.value}_{h.x}_{h.y}" + "".join(f"_{k}{_fmt(v)}" for k, v in at.items())
-        jobs.append((f"{name}.png", plot_heatmap, (grid,), dict(
-            xlabel=f"{h.x} (true plant / model)" if h.x != "mesh" else h.x,
-            ylabel=f"{h.y} (true plant / model)",
-            value_label=VALUE_LABELS.get(h.value, h.value),
-            title=f"{study.name}: " + ("; ".join(parts) if parts else f"{h.x} x {h.y}"))))
-    jobs.append((f"summary_{SUMMARY_VALUE}.png", plot_summary,
-                 (rows, list(study.axis_names), SUMMARY_VALUE), dict(
-                     value_label=VALUE_LABELS[SUMMARY_VALUE],
-                     title=f"{study.name}: every point", by_name=study.design == "cases")))
-    return jobs
-
-
-def render_png(name: str, fn, args: tuple, kwargs: dict) -> bytes:
-    """The PNG that ``fn(*args, path, **kwargs)`` writes, as bytes (a task of the cluster's:
-    the file is made in a temporary directory of the worker, the client writes it)."""
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / name
-        fn(*args, path, **kwargs)
-        return path.read_bytes()
-
-
-def _plots(study, rows, out: Path, client=None) -> list[str]:
-    """Write the study's plots into ``out``; return their file names. With a Dask ``client``
-    the plots are rendered by its workers, in parallel."""
-    jobs = _plot_jobs(study, rows)
-    if client is None:
-        for name, fn, args, kwargs in jobs:
-            fn(*args, out / name, **kwargs)
-        return [name for name, *_ in jobs]
-    futures = [client.submit(render_png, *job, pure=False) for job in jobs]
-    out.mkdir(parents=True, exist_ok=True)
-    for (name, *_), png in zip(jobs, client.gather(futures), strict=True):
-        (out / name).write_bytes(png)
-    return [name for name, *_ in jobs]
+        files.append(plot_heatmap(
+            grid, out / f"{name}.png", xlabel=f"{h.x} (true plant / model)" if h.x != "mesh"
+            else h.x, ylabel=f"{h.y} (true plant / model)", value_label=VALUE_LABELS.get(
+                h.value, h.value),
+            title=f"{study.name}: " + ("; ".join(parts) if parts else f"{h.x} x {h.y}"),
+        ).name)
+    files.append(plot_summary(
+        rows, list(study.axis_names), SUMMARY_VALUE, out / f"summary_{SUMMARY_VALUE}.png",
+        value_label=VALUE_LABELS[SUMMARY_VALUE], title=f"{study.name}: every point",
+        by_name=study.design == "cases",
+    ).name)
+    return files
 
 
 def run(args) -> int:
@@ -134,11 +108,6 @@ def run(args) -> int:
         parser.error(f"--workers must be in [1, 1024], got {args.workers}")
     if args.workers is not None and args.scheduler:
         parser.error("--workers sizes the embedded cluster; it cannot go with --scheduler")
-    if args.scheduler is None:
-        # the embedded cluster's workers fork from this server: its imports run beside ours
-        from flexmpc_ros.studies.engine import start_fork_server
-
-        start_fork_server()
     try:
         study = load_study(_resolve(args.study))
         points = expand(study)
@@ -160,8 +129,7 @@ def _run(args, study, points) -> int:
         print(f"flexmpc sweep: results store in {out}: {exc}", file=sys.stderr)
         return 1
     t0 = time.perf_counter()
-    session = None      # the cluster, if one is needed: closed once the plots are made
-    closing = None
+    closing = None      # the cluster closes while the table and the plots are written
     try:
         with store:
             n_missing = sum(p.key not in store for p in points)
@@ -180,28 +148,20 @@ def _run(args, study, points) -> int:
                 except PointFailed as exc:
                     print(f"flexmpc sweep: {exc}", file=sys.stderr)
                     return 1
+                finally:
+                    closing = session.close_behind()
             results = dict(store.rows)
         table = write_table(points, results, out / f"table.{args.format}", args.format)
         from flexmpc_ros.studies.table import rows as table_rows
 
         _, rows = table_rows(points, results)
-        client = None
-        if session is not None:
-            if not args.no_plots and len(session.client.scheduler_info()["workers"]) >= 2:
-                client = session.client     # the plots in parallel, on the workers
-            else:
-                closing, session = session.close_behind(), None    # while the plots are made
-        plots = [] if args.no_plots else _plots(study, rows, out, client)
-        if session is not None:
-            closing, session = session.close_behind(), None        # while the corners are
+        plots = [] if args.no_plots else _plots(study, rows, out)
         from flexmpc_ros.studies.corners import corner_table
 
         corners = corner_table(study, rows)
         if corners:
             (out / "corners.md").write_text(corners)
     finally:
-        if session is not None:
-            closing = session.close_behind()
         if closing is not None:
             closing.join()
     n_unstable = sum(not r["stable"] for r in rows)

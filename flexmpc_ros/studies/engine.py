@@ -60,47 +60,6 @@ class RunStats:
         return self.n_computed / self.wall_s if self.wall_s > 0 else 0.0
 
 
-#: Modules the embedded cluster's fork server imports once, so that each worker process
-#: forked from it starts with them loaded (a spawned worker imports them itself: about
-#: 1.3 s of CPU per worker for ``distributed`` and the closed loop's modules).
-FORKSERVER_PRELOAD = ("flexmpc_ros.studies.evaluate",)
-
-
-def start_fork_server() -> None:
-    """Start the fork server the embedded LocalCluster's workers are forked from.
-
-    The server is a fresh single-threaded process (safe to fork from, unlike this one, which
-    runs Dask's event loop in a thread) that imports ``distributed``'s own preload list and
-    :data:`FORKSERVER_PRELOAD` once. Its environment has Dask's pre-spawn variables
-    (``OPENBLAS_NUM_THREADS=1`` and the others of ``distributed.nanny.pre-spawn-environ``):
-    numpy's BLAS reads them when the server imports it, before any worker exists. Call it as
-    early as possible (the server's imports then run beside the caller's own); the cluster
-    started by :class:`DaskSession` uses it. Idempotent.
-    """
-    import multiprocessing.forkserver
-
-    import dask
-    from distributed.utils import get_mp_context
-
-    with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
-        ctx = get_mp_context()          # sets distributed's own preload list
-    preload = list(multiprocessing.forkserver._forkserver._preload_modules)
-    ctx.set_forkserver_preload(preload + [m for m in FORKSERVER_PRELOAD if m not in preload])
-    env = {k: str(v) for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()
-           if v is not None}
-    env.setdefault("PYTHONHASHSEED", "6640")   # as the nanny sets it for spawned workers
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        multiprocessing.forkserver.ensure_running()
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 class DaskSession:
     """A ``distributed.Client``: of ``scheduler`` (``tcp://HOST:PORT``) if given, else of a
     new LocalCluster of ``n_workers`` processes (default: one per CPU) that the session owns
@@ -126,13 +85,9 @@ class DaskSession:
                 raise ConnectionError(f"--scheduler {scheduler}: cannot connect: {exc}") \
                     from exc
             return
-        import dask
-
         n = n_workers or os.cpu_count() or 1
-        start_fork_server()
-        with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                        dashboard_address=None, silence_logs=logging.ERROR)
+        self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                    dashboard_address=None, silence_logs=logging.ERROR)
         try:
             self.client = Client(self.cluster)
         except BaseException:
