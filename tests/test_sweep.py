@@ -22,8 +22,8 @@ import yaml
 from flexmpc_ros.cli import main
 from flexmpc_ros.sim.closedloop import Scenario, simulate
 from flexmpc_ros.sim.metrics import METRIC_KEYS
-from flexmpc_ros.studies import engine, shipped_studies
-from flexmpc_ros.studies.evaluate import RESULT_COLUMNS, PointError
+from flexmpc_ros.studies import shipped_studies
+from flexmpc_ros.studies.evaluate import RESULT_COLUMNS
 from flexmpc_ros.studies.points import build_scenario, derived_seed, expand, scenario_key
 from flexmpc_ros.studies.spec import StudyError, load_study, parse_study
 from flexmpc_ros.studies.store import ResultStore
@@ -259,63 +259,16 @@ def test_small_sweep_on_local_cluster_then_rerun_computes_nothing(tmp_path, caps
             assert (float(c[k]) if c[k] else None) == r[k], k  # never reached: empty cell
 
 
-def test_short_points_go_several_to_a_task():
-    # 0.5 s points: 8 to a task by simulated time, at most len // (8 * workers) by balance
-    study = {"study": "g", "base": {"duration_s": 0.5}, "grid": {"seed": list(range(40))}}
-    points = expand(parse_study(study))
-    for n_workers, size in ((1, 5), (2, 2), (8, 1)):
-        groups = engine.group_points(points, n_workers)
-        assert [p for g in groups for p in g] == points        # every point once, in order
-        assert max(len(g) for g in groups) == size, n_workers
-    long = expand(parse_study({**study, "base": {"duration_s": 3.0}}))
-    assert all(len(g) == 1 for g in engine.group_points(long, 1))  # 2 x 3 s > 4 s
-    assert engine.group_points([], 2) == []
+def test_a_session_closes_its_cluster_behind_the_caller():
+    from flexmpc_ros.studies.engine import DaskSession
 
-
-@pytest.fixture
-def thread_client():
-    """A LocalCluster of one worker thread in this process (so monkeypatching reaches it)."""
-    from distributed import Client, LocalCluster
-
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
-                      dashboard_address=None) as cluster, Client(cluster) as client:
-        yield client
-
-
-def test_grouped_points_are_stored_once_and_a_failing_one_is_named(tmp_path, monkeypatch,
-                                                                    thread_client):
-    study = {"study": "t", "base": {"duration_s": 0.02}, "grid": {"seed": list(range(24))}}
-    points = expand(parse_study(study))
-    assert max(len(g) for g in engine.group_points(points, 1)) == 3
-    with ResultStore(tmp_path / "ok") as store:
-        stats = engine.run_points(points, store, thread_client, progress=False)
-        assert stats.n_computed == 24 and sorted(store.rows) == sorted(p.key for p in points)
-    assert len((tmp_path / "ok" / "results.jsonl").read_text().splitlines()) == 24
-
-    # the 5th point raises: the run stops naming that point, not its task's first
-    bad = points[4]
-    real = engine.evaluate_all.__globals__["evaluate"]
-
-    def evaluate(scenario):
-        if scenario == bad.scenario:
-            raise FloatingPointError("diverged")
-        return real(scenario)
-
-    monkeypatch.setitem(engine.evaluate_all.__globals__, "evaluate", evaluate)
-    with ResultStore(tmp_path / "bad") as store, \
-            pytest.raises(engine.PointFailed) as info:
-        engine.run_points(points, store, thread_client, progress=False)
-    msg = str(info.value)
-    assert bad.origin in msg and bad.key in msg and "FloatingPointError('diverged')" in msg
-    assert bad.key not in store
-
-
-def test_point_error_pickles_with_its_index():
-    import pickle
-
-    err = pickle.loads(pickle.dumps(PointError(3, "ValueError('x')")))
-    assert (err.index, err.message) == (3, "ValueError('x')")
-    assert str(err) == "point 3 of the task: ValueError('x')"
+    session = DaskSession(n_workers=1)
+    assert session.client.submit(os.getpid).result(timeout=60) != os.getpid()
+    t = session.close_behind()
+    t.join(timeout=60)
+    assert not t.is_alive()
+    assert session.client.status == "closed"
+    assert session.cluster.status.name == "closed" and not session.cluster.workers
 
 
 # ------------------------------------------------------------------ a real cluster

@@ -3,18 +3,16 @@
 :class:`DaskSession` (and :func:`dask_client`) gives a client of an embedded
 :class:`distributed.LocalCluster` (one single-threaded worker process per core: the closed
 loop is Python and numba code that holds the GIL between kernel calls) or of an existing
-cluster at ``tcp://HOST:PORT``. :func:`run_points` submits every point the store lacks and
-stores each result on the client as its task returns, so results reach the disk of the
-machine that runs the sweep whatever the cluster's file systems. Short points go several to a
-task (:func:`group_points`): Dask's own work per task, most of it on the client's process
-where the embedded scheduler runs, would otherwise take a share of the cores comparable to a
-short point's. Dask recomputes the tasks of a worker that dies (up to
-``distributed.scheduler.allowed-failures`` times per task); a client that dies leaves the
-stored results, and the next run submits the rest.
+cluster at ``tcp://HOST:PORT``.
+:func:`run_points` submits every point the store lacks, under the task key
+``flexmpc-point-<key>``, and stores each result on the client as it arrives, so results reach
+the disk of the machine that runs the sweep whatever the cluster's file systems. Dask
+recomputes the tasks of a worker that dies (up to ``distributed.scheduler.allowed-failures``
+times per task); a client that dies leaves the stored results, and the next run submits the
+rest.
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import sys
@@ -23,20 +21,14 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-from flexmpc_ros.studies.evaluate import PointError, evaluate_all, warm_up
+from flexmpc_ros.studies.evaluate import evaluate, warm_up
 from flexmpc_ros.studies.points import Point
 from flexmpc_ros.studies.store import ResultStore
 
 #: Seconds to wait for an existing scheduler to answer.
 CONNECT_TIMEOUT_S = 20.0
-#: Dask task key of a task of points: the prefix, then a hash of the points' keys.
-TASK_PREFIX = "flexmpc-points-"
-#: Simulated time a task of short points adds up to [s]: about 0.35 s of a worker's CPU at
-#: 1 kHz (S0's 1 s point takes about 0.09 s), against Dask's few milliseconds per task.
-TASK_SIMULATED_S = 4.0
-#: Tasks per worker a study is split into at least, so that its last tasks still spread over
-#: the workers (one point per task when a study has fewer points than that).
-MIN_TASKS_PER_WORKER = 8
+#: Dask task key of a point.
+TASK_PREFIX = "flexmpc-point-"
 
 
 class PointFailed(RuntimeError):
@@ -122,29 +114,6 @@ def dask_client(scheduler: str | None = None, n_workers: int | None = None):
         yield session.client
 
 
-def group_points(points: list[Point], n_workers: int) -> list[list[Point]]:
-    """``points`` in order, in groups of one task each: consecutive points up to
-    :data:`TASK_SIMULATED_S` of simulated time together (a longer point alone), and no more
-    per group than leaves :data:`MIN_TASKS_PER_WORKER` tasks per worker."""
-    cap = max(1, len(points) // (MIN_TASKS_PER_WORKER * max(1, n_workers)))
-    groups: list[list[Point]] = []
-    total = 0.0
-    for p in points:
-        d = float(p.scenario.duration_s)
-        if groups and len(groups[-1]) < cap and total + d <= TASK_SIMULATED_S:
-            groups[-1].append(p)
-            total += d
-        else:
-            groups.append([p])
-            total = d
-    return groups
-
-
-def _task_key(group: list[Point]) -> str:
-    h = hashlib.sha256("\n".join(p.key for p in group).encode()).hexdigest()[:24]
-    return f"{TASK_PREFIX}{h}"
-
-
 def _progress(total: int, initial: int, desc: str, enabled: bool):
     from tqdm import tqdm
 
@@ -158,11 +127,11 @@ def run_points(points: list[Point], store: ResultStore, client, *, desc: str = "
 
     The workers present are warmed up first (:func:`~flexmpc_ros.studies.evaluate.warm_up`,
     in parallel; ``RunStats.warm_up_s``, not part of ``wall_s``), so that the progress bar's
-    rate and time left are those of the points. The missing points go to the cluster in
-    tasks of :func:`group_points`; each point's result is added to ``store`` as its task
-    returns (then ``on_result(point, row)`` is called, if given). A point whose simulation
-    raises stops the run with :class:`PointFailed` naming it, after the other tasks are
-    cancelled; what completed stays stored.
+    rate and time left are those of the points. Each result is added to ``store`` as its task
+    finishes (then ``on_result(point, row)``
+    is called, if given). A point whose simulation raises stops the run with
+    :class:`PointFailed` naming it, after the other tasks are cancelled; what completed stays
+    stored.
     """
     from distributed import as_completed
 
@@ -176,27 +145,21 @@ def run_points(points: list[Point], store: ResultStore, client, *, desc: str = "
     info = client.scheduler_info()
     n_workers = len(info.get("workers", {}))
     bar = _progress(len(points), n_before, desc, progress)
-    groups = {_task_key(g): g for g in group_points(missing, n_workers)}
-    futures = [client.submit(evaluate_all, [p.scenario for p in g], key=key, pure=False)
-               for key, g in groups.items()]
+    by_key = {TASK_PREFIX + p.key: p for p in missing}
+    futures = [client.submit(evaluate, p.scenario, key=TASK_PREFIX + p.key, pure=False)
+               for p in missing]
     try:
         for fut in as_completed(futures):
-            group = groups[fut.key]
+            p = by_key[fut.key]
             if fut.status == "error":
                 exc = fut.exception()
-                if isinstance(exc, PointError):
-                    p = group[exc.index]
-                    raise PointFailed(f"{p.origin} (key {p.key}) failed: {exc.message}") \
-                        from exc
-                raise PointFailed(f"the task of {group[0].origin} and {len(group) - 1} more "
-                                  f"points failed: {exc!r}") from exc
-            rows = fut.result()
+                raise PointFailed(f"{p.origin} (key {p.key}) failed: {exc!r}") from exc
+            row = fut.result()
+            store.add(p.key, row)
             fut.release()
-            for p, row in zip(group, rows, strict=True):
-                store.add(p.key, row)
-                if on_result is not None:
-                    on_result(p, row)
-            bar.update(len(group))
+            bar.update(1)
+            if on_result is not None:
+                on_result(p, row)
     except BaseException:
         client.cancel(futures)
         raise

@@ -2,7 +2,6 @@
 
 :func:`evaluate` runs on a Dask worker; it takes the scenario and returns plain numbers, so
 what travels back to the client is a few hundred bytes, not the logged series.
-:func:`evaluate_all` runs several points as one Dask task (the engine groups short points).
 """
 from __future__ import annotations
 
@@ -58,32 +57,6 @@ def evaluate(scenario: Scenario) -> dict:
     row["wall_s"] = time.perf_counter() - t0
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     return row
-
-
-class PointError(Exception):
-    """A point of :func:`evaluate_all` raised: ``index`` is its place in the task's list,
-    ``message`` the ``repr`` of what it raised (plain values, so that it pickles back to the
-    client whatever the original exception held)."""
-
-    def __init__(self, index: int, message: str):
-        super().__init__(index, message)
-        self.index = index
-        self.message = message
-
-    def __str__(self) -> str:
-        return f"point {self.index} of the task: {self.message}"
-
-
-def evaluate_all(scenarios) -> list[dict]:
-    """:func:`evaluate` of each scenario, in order; the first that raises stops the task with
-    :class:`PointError` naming it."""
-    rows = []
-    for i, scenario in enumerate(scenarios):
-        try:
-            rows.append(evaluate(scenario))
-        except Exception as exc:
-            raise PointError(i, repr(exc)) from exc
-    return rows
 
 
 def warm_up() -> float:
