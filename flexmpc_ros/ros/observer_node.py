@@ -122,7 +122,7 @@ class ObserverNode(FlexNode):
         self.est_names = self.est_layout.names
         self.meas_codec = JointStateCodec(topics.MEASUREMENT_NAMES)
         # fields of MEASUREMENT_LAYOUT.unpack: the stamp, the positions, then the efforts
-        self._u_field = 1 + scenario.measured_index     # the vibration output used
+        self._u_field = 1 + self._rows[1]     # the vibration output used
         self._tau_field = 1 + len(topics.MEASUREMENT_NAMES)   # the torque in force
         self.cmd_codec = JointStateCodec(topics.COMMAND_NAMES)
         self.est_codec = JointStateCodec(self.est_names)
