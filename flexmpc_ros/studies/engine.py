@@ -58,7 +58,7 @@ class DaskSession:
     and closes.
 
     :meth:`close_behind` closes it in a thread, for a caller with other work to do meanwhile
-    (closing a LocalCluster waits about 0.3 s for its processes to end, using no CPU).
+    (closing a LocalCluster mostly waits for its worker processes to end).
 
     Raises
     ------
